@@ -1,0 +1,65 @@
+"""Simulated manipulation tasks, scripted demonstrators and dataset collection.
+
+* MuJoCo tabletop tasks modelled on robomimic's suite (:class:`Lift`,
+  :class:`PickPlaceCan`, :class:`NutAssemblySquare`) and Zhu et al.'s block stacking
+  (:class:`Stack`), registered with gymnasium as ``manipagents/<Task>-v0``;
+* :func:`make_env`: the same tasks (and dm_control's Jaco tasks, ``"jaco/<task>"``) as
+  TorchRL environments with our nested observation keys;
+* :func:`~manipagents.envs.demonstrators.make_demonstrator`: scripted operators of
+  controllable quality; :func:`~manipagents.envs.collect.collect_dataset` writes their
+  demonstrations as LeRobot datasets.
+
+Importing this package selects MuJoCo's EGL backend for offscreen rendering when
+``MUJOCO_GL`` is unset and there is no display (it must happen before ``mujoco`` is
+first imported). The TorchRL parts are imported on first use, so the gymnasium tasks and
+the demonstrators work without loading torch.
+"""
+
+import os
+import sys
+
+if "mujoco" not in sys.modules and not os.environ.get("DISPLAY"):
+    os.environ.setdefault("MUJOCO_GL", "egl")
+
+import gymnasium  # noqa: E402
+
+from manipagents.envs.base import ManipulationEnv  # noqa: E402
+from manipagents.envs.registry import GYM_IDS, TASKS, default_horizon, resolve_task  # noqa: E402
+from manipagents.envs.tasks import Lift, NutAssemblySquare, PickPlaceCan, Stack  # noqa: E402
+
+__all__ = [
+    "ManipulationEnv",
+    "Lift",
+    "PickPlaceCan",
+    "NutAssemblySquare",
+    "Stack",
+    "TASKS",
+    "GYM_IDS",
+    "resolve_task",
+    "default_horizon",
+    "make_env",
+    "reset_to_state",
+    "ManipulationTorchEnv",
+]
+
+for _name, _cls in TASKS.items():
+    if GYM_IDS[_name] not in gymnasium.registry:
+        gymnasium.register(
+            id=GYM_IDS[_name],
+            entry_point=f"{_cls.__module__}:{_cls.__name__}",
+            max_episode_steps=_cls.default_horizon,
+        )
+
+_LAZY = {
+    "make_env": "manipagents.envs.torchrl_env",
+    "reset_to_state": "manipagents.envs.torchrl_env",
+    "ManipulationTorchEnv": "manipagents.envs.torchrl_env",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

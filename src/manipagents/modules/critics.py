@@ -1,0 +1,363 @@
+"""Q-functions and Q-guided action selection for offline RL (robomimic App. C.2, C.3, D.1).
+
+* :class:`QNetwork` — ``Q(s, a) = MLP([phi(s), a])``, ``phi`` an
+  :class:`~manipagents.modules.ObservationEncoder`.
+* :class:`QEnsemble` — ``N`` critics of one architecture with stacked parameters,
+  evaluated in a single ``torch.vmap`` call. A loss registers it with
+  ``convert_to_functional(ensemble, "qvalue_network", create_target_params=True)``, so
+  ``torchrl.objectives.SoftUpdate`` maintains the target copy.
+* :class:`PerturbationActor` — BCQ's ``xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)``.
+* :class:`PolicySampler` — draws candidate actions from a stochastic actor (the GMM
+  sampler of robomimic Table 19).
+* :class:`ArgmaxQPolicy` — BCQ's rollout policy: sample candidates, optionally perturb
+  them, act with the one of highest ``Q_1``.
+* :func:`bellman_target` — ``y = r + (1 - terminated) * discount * V(s')``.
+
+Observations are read from a TensorDict holding the encoder's keys (the batch itself
+for ``s``, ``batch["next"]`` for ``s'``). The action may carry extra sample dimensions
+after the observation's batch dimensions (observation ``[B]``, actions ``[B, K, A]``):
+observation features are then computed once per state and broadcast over the samples.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from typing import Any, Protocol
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torch import nn
+from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import MLP
+
+from manipagents.modules.encoders import ObservationEncoder
+from manipagents.modules.heads import set_low_noise_eval
+
+__all__ = [
+    "ActionSampler",
+    "ArgmaxQPolicy",
+    "PerturbationActor",
+    "PolicySampler",
+    "QEnsemble",
+    "QNetwork",
+    "bellman_target",
+    "cat_broadcast",
+    "evaluation_mode",
+    "make_qvalue_ensemble",
+]
+
+
+def _relu_mlp(in_features: int, out_features: int, hidden_dims: Sequence[int]) -> MLP:
+    return MLP(in_features=in_features, out_features=out_features, num_cells=list(hidden_dims), activation_class=nn.ReLU)
+
+
+def cat_broadcast(features: torch.Tensor, tensor: torch.Tensor) -> torch.Tensor:
+    """``[features, tensor]`` along the last dim, ``features [*B, F]`` broadcast over ``tensor [*B, *S, D]``."""
+    extra = tensor.ndim - features.ndim
+    if extra < 0 or tensor.shape[: features.ndim - 1] != features.shape[:-1]:
+        raise ValueError(
+            f"cannot broadcast features of shape {tuple(features.shape)} over a tensor of shape "
+            f"{tuple(tensor.shape)}: expected the tensor's leading dims to start with {tuple(features.shape[:-1])}"
+        )
+    features = features.reshape(*features.shape[:-1], *([1] * extra), features.shape[-1])
+    return torch.cat([features.expand(*tensor.shape[:-1], features.shape[-1]), tensor], dim=-1)
+
+
+@contextmanager
+def evaluation_mode(*modules: nn.Module | None) -> Iterator[None]:
+    """Run ``modules`` in ``eval()`` mode (centre crops, running batch-norm statistics, low-noise heads), then restore.
+
+    robomimic keeps target networks in eval mode and samples BCQ's action proposals in
+    eval mode.
+    """
+    present = [m for m in modules if m is not None]
+    previous = [m.training for m in present]
+    for module in present:
+        module.eval()
+    try:
+        yield
+    finally:
+        for module, mode in zip(present, previous):
+            module.train(mode)
+
+
+def _encode(encoder: ObservationEncoder, observation: TensorDictBase) -> torch.Tensor:
+    values = []
+    for key in encoder.in_keys:
+        value = observation.get(key, None)
+        if value is None:
+            raise KeyError(f"observation entry {key} is missing: expected keys {encoder.in_keys}")
+        values.append(value)
+    return encoder(*values)
+
+
+class QNetwork(nn.Module):
+    """``Q(s, a) = MLP([phi(s), a])`` → ``[..., 1]`` (robomimic App. D.1: ReLU MLP, linear output).
+
+    Args:
+        obs_shapes: observation entries and their shapes (images HWC).
+        action_dim: size of the action (or of whatever the critic scores, e.g. a subgoal).
+        hidden_dims: MLP hidden sizes ((300, 400); (1024, 1024) for MH, Table 10).
+        **encoder_kwargs: options of :class:`~manipagents.modules.ObservationEncoder`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> q = QNetwork({("observation", "state"): (3,)}, action_dim=2, hidden_dims=(16,))
+        >>> obs = TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])
+        >>> q(obs, torch.zeros(4, 10, 2)).shape  # 10 candidate actions per state
+        torch.Size([4, 10, 1])
+    """
+
+    def __init__(
+        self,
+        obs_shapes: Mapping[NestedKey, Sequence[int]],
+        action_dim: int,
+        hidden_dims: Sequence[int] = (300, 400),
+        **encoder_kwargs: Any,
+    ) -> None:
+        super().__init__()
+        self.encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
+        self.action_dim = action_dim
+        self.mlp = _relu_mlp(self.encoder.out_dim + action_dim, 1, hidden_dims)
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """Observation keys read from the observation TensorDict."""
+        return list(self.encoder.in_keys)
+
+    def forward(self, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        return self.mlp(cat_broadcast(_encode(self.encoder, observation), action))
+
+
+class QEnsemble(nn.Module):
+    """``N`` critics with stacked parameters, evaluated in one vmapped call.
+
+    ``ensemble(observation, action)`` returns ``[N, *B, *S, 1]``;
+    ``ensemble(observation, action, member=i)`` evaluates critic ``i`` alone
+    (``[*B, *S, 1]``). The stacked parameters live in :attr:`params` (a
+    ``TensorDictParams`` of batch size ``[N]``); swapping them with
+    ``params.to_module(ensemble)`` (e.g. for target or detached parameters) works as
+    for any module.
+
+    Args:
+        critics: critics of identical architecture; each keeps its own initial values.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> ensemble = make_qvalue_ensemble({("observation", "state"): (3,)}, 2, num_critics=2, hidden_dims=(16,))
+        >>> obs = TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])
+        >>> ensemble(obs, torch.zeros(4, 2)).shape
+        torch.Size([2, 4, 1])
+    """
+
+    def __init__(self, critics: Sequence[nn.Module]) -> None:
+        super().__init__()
+        if len(critics) == 0:
+            raise ValueError("QEnsemble needs at least one critic")
+        self.num_critics = len(critics)
+        self.in_keys: list[NestedKey] = list(critics[0].in_keys)
+        self.params = TensorDict.from_modules(*critics, as_module=True)
+        base = copy.deepcopy(critics[0])
+        TensorDict.from_module(base).data.to("meta").to_module(base)
+        # kept out of the module tree: it only provides the computation, never the values
+        self.__dict__["_base"] = base
+
+    def train(self, mode: bool = True) -> QEnsemble:
+        self._base.train(mode)
+        return super().train(mode)
+
+    def _call(self, params: TensorDictBase, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        with params.to_module(self._base):
+            return self._base(observation, action)
+
+    def forward(self, observation: TensorDictBase, action: torch.Tensor, member: int | None = None) -> torch.Tensor:
+        if member is not None:
+            return self._call(self.params[member], observation, action)
+        return torch.vmap(self._call, (0, None, None), randomness="different")(self.params, observation, action)
+
+
+def make_qvalue_ensemble(
+    obs_shapes: Mapping[NestedKey, Sequence[int]],
+    action_dim: int,
+    *,
+    num_critics: int = 2,
+    hidden_dims: Sequence[int] = (300, 400),
+    **encoder_kwargs: Any,
+) -> QEnsemble:
+    """``num_critics`` independently initialised :class:`QNetwork` s stacked into a :class:`QEnsemble`."""
+    return QEnsemble([QNetwork(obs_shapes, action_dim, hidden_dims, **encoder_kwargs) for _ in range(num_critics)])
+
+
+class PerturbationActor(nn.Module):
+    """BCQ perturbation ``xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)`` (App. C.2, scale 0.05).
+
+    Trained to maximise ``Q_1(s, xi(s, a))`` for ``a`` drawn from the action sampler.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> actor = PerturbationActor({("observation", "state"): (3,)}, 2, hidden_dims=(16,))
+        >>> obs = TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])
+        >>> bool(((actor(obs, torch.zeros(4, 2)).abs()) <= 0.05).all())
+        True
+    """
+
+    def __init__(
+        self,
+        obs_shapes: Mapping[NestedKey, Sequence[int]],
+        action_dim: int,
+        hidden_dims: Sequence[int] = (300, 400),
+        *,
+        scale: float = 0.05,
+        **encoder_kwargs: Any,
+    ) -> None:
+        super().__init__()
+        self.encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
+        self.mlp = _relu_mlp(self.encoder.out_dim + action_dim, action_dim, hidden_dims)
+        self.scale = scale
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        return list(self.encoder.in_keys)
+
+    def forward(self, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        perturbation = torch.tanh(self.mlp(cat_broadcast(_encode(self.encoder, observation), action)))
+        return (action + self.scale * perturbation).clamp(-1.0, 1.0)
+
+
+class ActionSampler(Protocol):
+    """Anything that proposes ``n`` candidate actions per state: the VAE or a :class:`PolicySampler`."""
+
+    in_keys: list[NestedKey]
+
+    def sample(self, condition: TensorDictBase, n: int) -> torch.Tensor:
+        """``[*B, n, A]`` candidates for the states in ``condition`` (batch ``[*B]``)."""
+
+
+class PolicySampler(nn.Module):
+    """Candidate actions drawn from a stochastic actor's distribution (robomimic Table 19: GMM sampler).
+
+    Args:
+        actor: a probabilistic TensorDict actor with ``get_dist(td)``, e.g.
+            ``make_actor(obs_shapes, 7, head="gmm")``.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from manipagents.modules import make_actor
+        >>> sampler = PolicySampler(make_actor({("observation", "state"): (3,)}, 2, mlp_dims=(16,)))
+        >>> obs = TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])
+        >>> sampler.sample(obs, 10).shape
+        torch.Size([4, 10, 2])
+    """
+
+    def __init__(self, actor: TensorDictModuleBase) -> None:
+        super().__init__()
+        self.actor = actor
+        self.in_keys: list[NestedKey] = list(actor.in_keys)
+
+    def distribution(self, condition: TensorDictBase) -> torch.distributions.Distribution:
+        with set_exploration_type(ExplorationType.RANDOM):
+            return self.actor.get_dist(condition.select(*self.in_keys))
+
+    def log_prob(self, condition: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """``log pi(a | s)``, ``[*B]``, under the trained distribution (low-noise evaluation off)."""
+        with set_low_noise_eval(self.actor, False):
+            return self.distribution(condition).log_prob(action)
+
+    def sample(self, condition: TensorDictBase, n: int) -> torch.Tensor:
+        return self.distribution(condition).sample((n,)).movedim(0, -2)
+
+
+class ArgmaxQPolicy(TensorDictModuleBase):
+    """BCQ rollout policy (App. C.2): ``a = argmax_{a_i} Q_1(s, a_i)`` over ``num_samples`` candidates.
+
+    The candidates ``a_i`` are drawn from ``sampler`` at the current state and, when a
+    ``perturbation`` actor is given, perturbed by it; ``Q_1`` is critic 0 of the ensemble
+    (robomimic ``BCQ._get_best_value``). Writes ``action_key``; runs without gradients.
+
+    Args:
+        sampler: proposes candidates (:class:`~manipagents.modules.vae.VAE`, :class:`PolicySampler`).
+        critic: the :class:`QEnsemble`.
+        perturbation: optional :class:`PerturbationActor`.
+        num_samples: candidates per state (100, Table 10).
+        action_key: where the action is written.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from manipagents.modules.vae import VAE
+        >>> shapes = {("observation", "state"): (3,)}
+        >>> policy = ArgmaxQPolicy(VAE(2, shapes, latent_dim=4, encoder_dims=(16,), decoder_dims=(16,)),
+        ...                        make_qvalue_ensemble(shapes, 2, hidden_dims=(16,)), num_samples=100)
+        >>> policy(TensorDict({("observation", "state"): torch.zeros(5, 3)}, [5]))["action"].shape
+        torch.Size([5, 2])
+    """
+
+    def __init__(
+        self,
+        sampler: ActionSampler,
+        critic: QEnsemble,
+        perturbation: PerturbationActor | None = None,
+        *,
+        num_samples: int = 100,
+        action_key: NestedKey = "action",
+    ) -> None:
+        super().__init__()
+        if num_samples < 1:
+            raise ValueError(f"num_samples must be at least 1, got {num_samples}")
+        self.sampler = sampler
+        self.critic = critic
+        self.perturbation = perturbation
+        self.num_samples = num_samples
+        in_keys = list(sampler.in_keys)
+        for module in (critic, perturbation):
+            for key in [] if module is None else module.in_keys:
+                if key not in in_keys:
+                    in_keys.append(key)
+        self.in_keys = in_keys
+        self.out_keys = [action_key]
+
+    @torch.no_grad()
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        candidates = self.sampler.sample(tensordict, self.num_samples)
+        if self.perturbation is not None:
+            candidates = self.perturbation(tensordict, candidates)
+        values = self.critic(tensordict, candidates, member=0)
+        best = values.argmax(dim=-2, keepdim=True).expand(*values.shape[:-2], 1, candidates.shape[-1])
+        tensordict.set(self.out_keys[0], candidates.gather(-2, best).squeeze(-2))
+        return tensordict
+
+
+def bellman_target(
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    next_value: torch.Tensor,
+    discount: torch.Tensor | float,
+    *,
+    infinite_horizon: bool = False,
+) -> torch.Tensor:
+    """``y = r + (1 - terminated) * discount * V(s')`` (all ``[..., 1]``).
+
+    ``discount`` is ``gamma`` or, for n-step returns, the per-sample ``gamma ** n`` (with
+    ``r`` the discounted n-step reward sum). ``infinite_horizon=True`` treats a terminal
+    state as absorbing with its reward repeated forever: the terminal reward becomes
+    ``r / (1 - discount)`` (robomimic ``BCQ.process_batch_for_training``).
+    """
+    if not (reward.shape == terminated.shape == next_value.shape):
+        raise ValueError(
+            f"reward {tuple(reward.shape)}, terminated {tuple(terminated.shape)} and next value "
+            f"{tuple(next_value.shape)} must have the same shape [..., 1]"
+        )
+    if isinstance(discount, torch.Tensor) and discount.shape != reward.shape:
+        raise ValueError(f"discount {tuple(discount.shape)} must have the reward's shape {tuple(reward.shape)}")
+    terminated = terminated.bool()
+    if infinite_horizon:
+        reward = torch.where(terminated, reward / (1.0 - discount), reward)
+    return reward + (~terminated).to(reward.dtype) * discount * next_value

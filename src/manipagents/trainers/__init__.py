@@ -1,0 +1,87 @@
+"""Offline training: configs and presets, the training loop, evaluation, checkpoints, logging.
+
+>>> from manipagents.trainers import get_preset, apply_overrides, train  # doctest: +SKIP
+>>> config = apply_overrides(get_preset("bc_rnn/low_dim/ph"), ["dataset=data/lift_ph", "env=Lift"])
+>>> result = train(config)
+"""
+
+from manipagents.trainers.algorithms import (
+    AlgorithmParts,
+    DataSpec,
+    OptimizerGroup,
+    algorithm_builders,
+    build_algorithm,
+    register_algorithm,
+)
+from manipagents.trainers.checkpoint import load_checkpoint, save_checkpoint
+from manipagents.trainers.config import (
+    ActorConfig,
+    BCConfig,
+    BCRNNConfig,
+    ConfigError,
+    EvalConfig,
+    LoggingConfig,
+    ObservationConfig,
+    RNNConfig,
+    TrainConfig,
+    TrainingConfig,
+    apply_overrides,
+    config_from_dict,
+    config_to_dict,
+    load_config,
+    register_algorithm_config,
+    save_config,
+)
+from manipagents.trainers.distributed import DistributedContext, init_distributed
+from manipagents.trainers.evaluation import RolloutPolicy, evaluate, record_video
+from manipagents.trainers.logging import RunLogger, make_logger, plot_learning_curves, write_video
+from manipagents.trainers.offline import OfflineTrainer, TrainResult, load_policy, resume, train
+from manipagents.trainers.presets import get_preset, preset_names, register_preset, rollout_horizon
+from manipagents.trainers.selection import EvalResult, PolicySelection
+
+__all__ = [
+    "ActorConfig",
+    "AlgorithmParts",
+    "BCConfig",
+    "BCRNNConfig",
+    "ConfigError",
+    "DataSpec",
+    "DistributedContext",
+    "EvalConfig",
+    "EvalResult",
+    "LoggingConfig",
+    "ObservationConfig",
+    "OfflineTrainer",
+    "OptimizerGroup",
+    "PolicySelection",
+    "RNNConfig",
+    "RolloutPolicy",
+    "RunLogger",
+    "TrainConfig",
+    "TrainResult",
+    "TrainingConfig",
+    "algorithm_builders",
+    "apply_overrides",
+    "build_algorithm",
+    "config_from_dict",
+    "config_to_dict",
+    "evaluate",
+    "get_preset",
+    "init_distributed",
+    "load_checkpoint",
+    "load_config",
+    "load_policy",
+    "make_logger",
+    "plot_learning_curves",
+    "preset_names",
+    "record_video",
+    "register_algorithm",
+    "register_algorithm_config",
+    "register_preset",
+    "resume",
+    "rollout_horizon",
+    "save_checkpoint",
+    "save_config",
+    "train",
+    "write_video",
+]

@@ -1,0 +1,725 @@
+"""The offline training loop (robomimic App. B.2) with policy selection (Sec. 4.5).
+
+A run trains for N epochs of M gradient steps on batches from the train split,
+computes the validation loss on the held-out split after every epoch, evaluates the
+policy with R rollouts every E epochs (and at the last epoch), and keeps three
+checkpoints — best success rate, lowest validation loss, last — whose results it prints
+side by side at the end (the lowest-validation-loss checkpoint is evaluated then if its
+epoch had no rollouts). Everything algorithm-specific comes from
+:class:`~manipagents.trainers.algorithms.AlgorithmParts`.
+
+Reproducibility: the replay buffers sample with their own seeded generators,
+evaluation runs under a forked RNG seeded per epoch, and every checkpoint stores the
+RNG states, so ``resume`` continues an interrupted run with the same losses as an
+uninterrupted one (on CPU, same seed).
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from datetime import datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDictBase
+from torchrl.envs import EnvBase
+from tqdm.auto import tqdm
+
+from manipagents.data.errors import DatasetError, suggest
+from manipagents.data.keys import feature_to_key, key_to_feature
+from manipagents.data.normalize import Normalizer
+
+from .algorithms import AlgorithmParts, DataSpec, build_algorithm
+from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict, save_config
+from .distributed import DistributedContext, init_distributed
+from .evaluation import RolloutPolicy, evaluate, record_video
+from .logging import TRAIN_KEY, VALID_KEY, RunLogger, make_logger, write_video
+from .presets import rollout_horizon
+from .selection import SELECTION_TAGS, EvalResult, PolicySelection
+
+__all__ = [
+    "OfflineTrainer",
+    "TrainResult",
+    "train",
+    "resume",
+    "DEFAULT_OBSERVATION_KEYS",
+    "observation_keys",
+    "data_spec",
+    "make_normalizer",
+    "make_eval_env",
+    "load_policy",
+    "LoadedPolicy",
+]
+
+#: robomimic's observation sets (App. E.2): proprioception (+ object features for
+#: low-dim agents, + agent-view and wrist cameras for image agents).
+DEFAULT_OBSERVATION_KEYS = {
+    "low_dim": (
+        "observation.robot0_eef_pos",
+        "observation.robot0_eef_quat",
+        "observation.robot0_gripper_qpos",
+        "observation.object",
+    ),
+    "image": (
+        "observation.robot0_eef_pos",
+        "observation.robot0_eef_quat",
+        "observation.robot0_gripper_qpos",
+        "observation.images.agentview",
+        "observation.images.robot0_eye_in_hand",
+    ),
+}
+
+Callback = Callable[["OfflineTrainer", int, Mapping[str, float]], None]
+
+
+@dataclass
+class TrainResult:
+    """What a finished run leaves behind."""
+
+    run_dir: Path | None
+    selection: PolicySelection
+    history: list[dict[str, float]]
+
+
+class OfflineTrainer:
+    """Runs the epochs of one offline training run.
+
+    Args:
+        config: the run's config.
+        parts: the algorithm's loss, optimisers, updaters and rollout policy.
+        spec: observation/action shapes the networks were built for (saved in checkpoints).
+        train_buffer: replay buffer over the training episodes.
+        valid_buffer: replay buffer over the validation episodes (None: no validation).
+        generators: named sampler generators whose states go into checkpoints.
+        normalizer: observation/action normaliser applied to batches (None: raw data).
+        env_factory: builds the batched evaluation env (None: no rollouts).
+        video_env_factory: builds a one-env env emitting camera frames for videos.
+        run_dir: where checkpoints, logs, plots and videos go (None: nothing is written).
+        logger: per-epoch metrics.
+        context: this process's place in a data-parallel run.
+        device: the training device.
+        callbacks: called as ``callback(trainer, epoch, metrics)`` after every epoch.
+    """
+
+    def __init__(
+        self,
+        config: TrainConfig,
+        parts: AlgorithmParts,
+        spec: DataSpec,
+        *,
+        train_buffer: Any,
+        valid_buffer: Any = None,
+        generators: Mapping[str, torch.Generator] | None = None,
+        normalizer: Normalizer | None = None,
+        env_factory: Callable[[], EnvBase] | None = None,
+        video_env_factory: Callable[[], EnvBase] | None = None,
+        run_dir: Path | None = None,
+        logger: RunLogger | None = None,
+        context: DistributedContext = DistributedContext(),
+        device: torch.device | str = "cpu",
+        callbacks: Sequence[Callback] = (),
+    ) -> None:
+        self.config = config
+        self.parts = parts
+        self.spec = spec
+        self.train_buffer = train_buffer
+        self.valid_buffer = valid_buffer
+        self.generators = dict(generators or {})
+        self.normalizer = normalizer
+        self.env_factory = env_factory
+        self.video_env_factory = video_env_factory
+        self.run_dir = run_dir
+        self.logger = logger or RunLogger(None)
+        self.context = context
+        self.device = torch.device(device)
+        self.callbacks = list(callbacks)
+        self.selection = PolicySelection()
+        self.epoch = 0
+        self.step = 0
+        self._env: EnvBase | None = None
+        self._parameters = [p for group in parts.optimizers for p in group.parameters]
+
+    # ------------------------------------------------------------------ loop
+
+    def fit(self) -> TrainResult:
+        """Train from the current epoch to ``train.num_epochs``; report the three checkpoints."""
+        cfg = self.config
+        total = cfg.train.num_epochs * cfg.train.steps_per_epoch
+        show = cfg.logging.progress and self.context.is_main
+        with tqdm(total=total, initial=self.step, disable=not show, desc=cfg.run_name, dynamic_ncols=True) as bar:
+            for epoch in range(self.epoch + 1, cfg.train.num_epochs + 1):
+                metrics = self.train_epoch(bar)
+                self.epoch = epoch
+                tags: list[str] = []
+                if self.context.is_main:
+                    valid = self.validate()
+                    metrics.update(valid)
+                    evaluation = self.evaluate_policy(epoch) if self._evaluation_due(epoch) else None
+                    if evaluation is not None:
+                        metrics.update(_eval_metrics(evaluation))
+                        bar.set_postfix(success=f"{evaluation.success_rate:.2f}", refresh=False)
+                    tags = self.selection.update(epoch, valid_loss=valid.get(VALID_KEY), evaluation=evaluation)
+                    self.logger.log_epoch(epoch, metrics)
+                self.save(tags, final=epoch == cfg.train.num_epochs)
+                for callback in self.callbacks:
+                    callback(self, epoch, metrics)
+        if self.context.is_main:
+            self._evaluate_selected()
+            self._report()
+        self.close()
+        return TrainResult(self.run_dir, self.selection, self.logger.history)
+
+    def train_epoch(self, bar: tqdm | None = None) -> dict[str, float]:
+        """M gradient steps; returns the epoch means of the loss entries and timings."""
+        self.parts.loss.train()
+        outputs = []
+        sample_time = step_time = 0.0
+        for _ in range(self.config.train.steps_per_epoch):
+            start = time.perf_counter()
+            batch = self.train_buffer.sample()
+            sampled = time.perf_counter()
+            outputs.append(self.optimize(batch))
+            step_time += time.perf_counter() - sampled
+            sample_time += sampled - start
+            self.step += 1
+            if bar is not None:
+                bar.update(1)
+        metrics = {f"train/{k}": v for k, v in _mean_scalars(outputs).items()}
+        metrics[TRAIN_KEY] = sum(metrics[f"train/{k}"] for k in self.parts.validation_keys)
+        steps = self.config.train.steps_per_epoch
+        metrics["time/sample_ms"] = 1e3 * sample_time / steps
+        metrics["time/step_ms"] = 1e3 * step_time / steps
+        return metrics
+
+    def optimize(self, batch: TensorDictBase) -> TensorDictBase:
+        """One gradient step of every optimiser on ``batch``; returns the detached loss entries.
+
+        Each optimiser group's terms are back-propagated into that group's parameters
+        only; gradients are averaged across ranks before the steps; target networks are
+        updated after them.
+        """
+        out = self.parts.loss(batch)
+        groups = self.parts.optimizers
+        for group in groups:
+            group.optimizer.zero_grad(set_to_none=True)
+        for index, group in enumerate(groups):
+            total = sum(out.get(key) for key in group.loss_keys)
+            torch.autograd.backward(total, inputs=group.parameters, retain_graph=index < len(groups) - 1)
+        for group in groups:
+            self.context.all_reduce_gradients(group.parameters)
+            if group.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(group.parameters, group.max_grad_norm)
+            group.optimizer.step()
+        for updater in self.parts.updaters:
+            updater.step()
+        return out.detach()
+
+    @torch.no_grad()
+    def validate(self) -> dict[str, float]:
+        """Mean loss entries over ``train.validation_batches`` batches of the validation split."""
+        if self.valid_buffer is None or self.config.train.validation_batches < 1:
+            return {}
+        loss = self.parts.loss
+        loss.eval()
+        try:
+            outputs = [loss(self.valid_buffer.sample()).detach() for _ in range(self.config.train.validation_batches)]
+        finally:
+            loss.train()
+        metrics = {f"valid/{k}": v for k, v in _mean_scalars(outputs).items()}
+        metrics[VALID_KEY] = sum(metrics[f"valid/{k}"] for k in self.parts.validation_keys)
+        return metrics
+
+    def _evaluation_due(self, epoch: int) -> bool:
+        every = self.config.eval.every_epochs
+        if self.env_factory is None or every < 1:
+            return False
+        return epoch % every == 0 or epoch == self.config.train.num_epochs
+
+    def evaluate_policy(self, epoch: int) -> EvalResult:
+        """R rollouts of the current weights, under an RNG seeded by ``epoch``.
+
+        The training RNG stream is left untouched, so evaluations do not change training.
+        """
+        cfg = self.config
+        if self._env is None:
+            self._env = self.env_factory()
+        policy = self.rollout_policy()
+        horizon = self.horizon
+        devices = [self.device] if self.device.type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(derive_seed(cfg.seed, 3, epoch))
+            self.parts.policy.eval()
+            try:
+                result = evaluate(
+                    self._env, policy, cfg.eval.rollouts, max_steps=horizon, seed=derive_seed(cfg.seed, 4, epoch)
+                )
+                if cfg.eval.video and self.video_env_factory is not None and self.run_dir is not None:
+                    self._write_video(policy, epoch)
+            finally:
+                self.parts.policy.train()
+        return result
+
+    def _write_video(self, policy: RolloutPolicy, epoch: int) -> None:
+        env = self.video_env_factory()
+        try:
+            frames = record_video(
+                env,
+                policy,
+                max_steps=self.horizon,
+                frame_key=("observation", "images", self.config.eval.video_camera),
+                seed=derive_seed(self.config.seed, 5, epoch),
+            )
+        finally:
+            env.close()
+        write_video(self.run_dir / "videos" / f"epoch_{epoch:05d}.mp4", frames)
+
+    @property
+    def horizon(self) -> int:
+        """Rollout horizon: ``eval.horizon`` or robomimic Table 5."""
+        return self.config.eval.horizon or rollout_horizon(self.config.env, self.config.dataset_type)
+
+    def rollout_policy(self) -> RolloutPolicy:
+        """The policy as the evaluation env runs it (normalisation and device handled)."""
+        return RolloutPolicy(self.parts.policy, normalizer=self.normalizer, device=self.device)
+
+    def _evaluate_selected(self) -> None:
+        """Evaluate the selected checkpoints whose epochs had no rollouts (e.g. lowest validation loss)."""
+        pending = self.selection.unevaluated()
+        if not pending or self.env_factory is None or self.config.eval.every_epochs < 1 or self.run_dir is None:
+            return
+        current = {k: v.clone() for k, v in self.parts.loss.state_dict().items()}
+        for tag, epoch in pending.items():
+            self.parts.loss.load_state_dict(load_checkpoint(self.checkpoint_path(tag), self.device)["model"])
+            self.selection.add_evaluation(epoch, self.evaluate_policy(epoch))
+        self.parts.loss.load_state_dict(current)
+
+    def _report(self) -> None:
+        table = self.selection.table()
+        print(f"\n{self.config.run_name}: policy selection (robomimic Sec. 4.5)\n{table}")
+        self.logger.log_text("selection", table)
+        if self.run_dir is not None:
+            (self.run_dir / "selection.txt").write_text(table + "\n")
+
+    def close(self) -> None:
+        """Close the evaluation env."""
+        if self._env is not None:
+            self._env.close()
+            self._env = None
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def checkpoint_path(self, tag: str) -> Path:
+        if self.run_dir is None:
+            raise ValueError("this trainer has no run_dir: it writes no checkpoints")
+        return self.run_dir / "checkpoints" / f"{tag}.pt"
+
+    def save(self, tags: Iterable[str], *, final: bool = False) -> None:
+        """Write the checkpoints named by ``tags`` (collective in a data-parallel run)."""
+        rng = self.context.all_gather_object(capture_rng_state(self.generators))
+        if not self.context.is_main or self.run_dir is None:
+            return
+        tags = set(tags)
+        if "last" in tags and not (final or self.epoch % self.config.train.checkpoint_every == 0):
+            tags.discard("last")
+        if not tags:
+            return
+        payload = self.state_dict(rng)
+        for tag in sorted(tags, key=SELECTION_TAGS.index):
+            save_checkpoint(self.checkpoint_path(tag), payload)
+
+    def state_dict(self, rng: list[dict[str, Any]] | None = None) -> dict[str, Any]:
+        """The checkpoint payload (see :mod:`manipagents.trainers.checkpoint`)."""
+        return {
+            "config": config_to_dict(self.config),
+            "epoch": self.epoch,
+            "step": self.step,
+            "model": self.parts.loss.state_dict(),
+            "optimizers": {g.name: g.optimizer.state_dict() for g in self.parts.optimizers},
+            "normalizer": normalizer_state(self.normalizer),
+            "specs": self.spec.to_dict(),
+            "rng": rng if rng is not None else [capture_rng_state(self.generators)],
+            "trainer": {"selection": self.selection.state_dict(), "logger": self.logger.state_dict()},
+        }
+
+    def load_state_dict(self, payload: Mapping[str, Any]) -> None:
+        """Restore a checkpoint written by :meth:`save`, RNG states included."""
+        self.parts.loss.load_state_dict(payload["model"])
+        saved = payload["optimizers"]
+        for group in self.parts.optimizers:
+            if group.name not in saved:
+                raise KeyError(f"the checkpoint has no state for optimiser {group.name!r} (it has {sorted(saved)})")
+            group.optimizer.load_state_dict(saved[group.name])
+        if (self.normalizer is None) != (payload["normalizer"] is None):
+            raise ValueError("the checkpoint and the config disagree on observation/action normalisation")
+        if self.normalizer is not None:
+            self.normalizer.load_state_dict(payload["normalizer"]["state"])
+        rng = payload["rng"]
+        if len(rng) != self.context.world_size:
+            raise ValueError(f"the checkpoint was written by {len(rng)} processes, this run has {self.context.world_size}")
+        restore_rng_state(rng[self.context.rank], self.generators)
+        self.epoch, self.step = int(payload["epoch"]), int(payload["step"])
+        self.selection.load_state_dict(payload["trainer"]["selection"])
+        self.logger.load_state_dict(payload["trainer"]["logger"])
+
+
+# ---------------------------------------------------------------------- helpers
+
+
+def _mean_scalars(outputs: Sequence[TensorDictBase]) -> dict[str, float]:
+    """Mean over a list of loss outputs of every scalar entry."""
+    if not outputs:
+        return {}
+    keys = [k for k, v in outputs[0].items(True, True) if v.ndim == 0]
+    return {
+        key_to_feature(k).replace(".", "/"): float(torch.stack([o.get(k) for o in outputs]).float().mean())
+        for k in keys
+    }
+
+
+def _eval_metrics(result: EvalResult) -> dict[str, float]:
+    return {
+        "eval/success_rate": result.success_rate,
+        "eval/return": result.mean_return,
+        "eval/length": result.mean_length,
+    }
+
+
+def derive_seed(seed: int, *stream: int) -> int:
+    """An independent 31-bit seed for stream ``stream`` of run seed ``seed``."""
+    return int(np.random.SeedSequence([seed, *stream]).generate_state(1)[0] & 0x7FFFFFFF)
+
+
+def seed_everything(seed: int) -> None:
+    """Seed torch, numpy and python's RNGs."""
+    torch.manual_seed(seed)
+    np.random.seed(seed % 2**32)
+    random.seed(seed)
+
+
+def observation_keys(config: TrainConfig, source: Any) -> list[str]:
+    """The observation feature names the networks read, checked against the dataset."""
+    names = list(config.observation.keys or DEFAULT_OBSERVATION_KEYS[config.obs_mode])
+    present = {key_to_feature(k) for k in source.as_tensordict().keys(True, True)}
+    for name in names:
+        if name not in present:
+            available = sorted(n for n in present if n.startswith("observation."))
+            raise DatasetError(
+                f"observation {name!r} is not in the dataset {getattr(source, 'root', '')}{suggest(name, available)}; "
+                f"available: {available} (set observation.keys=...)"
+            )
+    return names
+
+
+def data_spec(source: Any, obs_names: Sequence[str]) -> DataSpec:
+    """Shapes and dtypes of the chosen observations and of the action, from the data itself."""
+    data = source.as_tensordict()
+    shapes, dtypes = {}, {}
+    for name in obs_names:
+        value = data.get(feature_to_key(name))
+        shapes[feature_to_key(name)] = tuple(value.shape[1:])
+        dtypes[feature_to_key(name)] = str(value.dtype).removeprefix("torch.")
+    action = data.get("action", None)
+    if action is None or action.ndim != 2:
+        raise DatasetError(f"dataset {getattr(source, 'root', '')} needs a flat 'action' feature [num_frames, action_dim]")
+    return DataSpec(obs_shapes=shapes, obs_dtypes=dtypes, action_dim=int(action.shape[-1]))
+
+
+def make_normalizer(config: TrainConfig, source: Any, spec: DataSpec) -> Normalizer | None:
+    """The normaliser ``config.observation`` asks for (None if neither observations nor actions)."""
+    modes: dict[str, str] = {}
+    if config.observation.normalize:
+        modes.update({key_to_feature(k): "mean_std" for k, s in spec.obs_shapes.items() if len(s) != 3})
+    if config.observation.normalize_actions:
+        modes["action"] = "min_max"
+    return Normalizer(source.stats, modes) if modes else None
+
+
+def normalizer_state(normalizer: Normalizer | None) -> dict[str, Any] | None:
+    """What a checkpoint keeps of a normaliser: its modes and buffers."""
+    if normalizer is None:
+        return None
+    return {"modes": dict(normalizer.modes), "state": normalizer.state_dict()}
+
+
+def normalizer_from_state(state: Mapping[str, Any] | None) -> Normalizer | None:
+    """Rebuild a normaliser from :func:`normalizer_state` without the dataset."""
+    if state is None:
+        return None
+    modes = dict(state["modes"])
+    # placeholder statistics of the right shapes; the saved buffers replace them
+    stats = {}
+    for index, feature in enumerate(modes):
+        shape = tuple(state["state"][f"shift_{index}"].shape)
+        zeros, ones = np.zeros(shape), np.ones(shape)
+        stats[feature] = {"mean": zeros, "std": ones, "min": -ones, "max": ones}
+    normalizer = Normalizer(stats, modes)
+    normalizer.load_state_dict(state["state"])
+    return normalizer
+
+
+def make_eval_env(
+    config: TrainConfig,
+    parts: AlgorithmParts,
+    *,
+    num_envs: int,
+    obs_mode: str,
+    seed: int,
+    image_size: int = 84,
+) -> EnvBase:
+    """The evaluation env of ``config``: ``num_envs`` batched tasks with the policy's transforms.
+
+    Episodes end at the rollout horizon (``eval.horizon`` or robomimic Table 5) and, with
+    ``eval.terminate_on_success``, at the first success.
+    """
+    from torchrl.envs import Compose, TransformedEnv
+
+    from manipagents.envs import make_env
+
+    horizon = config.eval.horizon or rollout_horizon(config.env, config.dataset_type)
+    env = make_env(
+        config.env,
+        num_envs,
+        obs_mode=obs_mode,
+        horizon=horizon,
+        seed=seed,
+        parallel=config.eval.parallel and num_envs > 1,
+        image_size=image_size,
+        terminate_on_success=config.eval.terminate_on_success,
+    )
+    if parts.env_transforms:
+        env = TransformedEnv(env, Compose(*[t.clone() for t in parts.env_transforms]))
+    return env
+
+
+def _image_size(spec: DataSpec) -> int | None:
+    """Height of the policy's camera images (None when it reads none)."""
+    sizes = {shape[0] for shape in spec.obs_shapes.values() if len(shape) == 3}
+    if len(sizes) > 1:
+        raise DatasetError(f"camera observations of different sizes {sorted(sizes)} cannot come from one env")
+    return sizes.pop() if sizes else None
+
+
+def _load_source(config: TrainConfig) -> Any:
+    from manipagents.data import load_lerobot
+
+    if config.dataset is None:
+        raise ValueError("no dataset: set dataset=PATH (a LeRobot dataset folder)")
+    return load_lerobot(config.dataset, cache_dir=config.dataset_cache)
+
+
+def _replay_buffers(config: TrainConfig, parts: AlgorithmParts, source: Any, rank: int, device: torch.device):
+    from manipagents.data.replay import make_replay_buffer
+
+    train_cfg = config.train
+    common = dict(
+        kind=parts.sample_kind,
+        batch_size=train_cfg.batch_size,
+        filter_key=train_cfg.filter_key,
+        keys=parts.sample_keys,
+        device=device,
+        **parts.sampler_kwargs,
+    )
+    if train_cfg.valid_split is not None and train_cfg.valid_split not in source.splits:
+        raise DatasetError(
+            f"dataset {getattr(source, 'root', '')} has no {train_cfg.valid_split!r} split (splits: {sorted(source.splits)}); "
+            "set train.valid_split=none to train on every episode without validation"
+        )
+    train_buffer = make_replay_buffer(
+        source, split=train_cfg.train_split, seed=derive_seed(config.seed, 1, rank), **common
+    )
+    valid_buffer = None
+    if train_cfg.valid_split is not None and train_cfg.validation_batches > 0:
+        valid_buffer = make_replay_buffer(source, split=train_cfg.valid_split, seed=derive_seed(config.seed, 2), **common)
+    generators = {"train": train_buffer.sampler.generator}
+    if valid_buffer is not None:
+        generators["valid"] = valid_buffer.sampler.generator
+    return train_buffer, valid_buffer, generators
+
+
+def _run_dir(config: TrainConfig) -> Path:
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    root = Path(config.output_dir) / config.run_name
+    run_dir = root / stamp
+    suffix = 1
+    while run_dir.exists():
+        run_dir = root / f"{stamp}-{suffix}"
+        suffix += 1
+    run_dir.mkdir(parents=True)
+    return run_dir
+
+
+def train(
+    config: TrainConfig,
+    *,
+    source: Any = None,
+    env_factory: Callable[[AlgorithmParts], EnvBase] | None = None,
+    callbacks: Sequence[Callback] = (),
+    checkpoint: Mapping[str, Any] | None = None,
+    run_dir: str | Path | None = None,
+) -> TrainResult:
+    """Train ``config`` end to end: dataset → replay buffer → loss → rollouts → checkpoints.
+
+    Args:
+        config: the run (see :func:`~manipagents.trainers.get_preset` and
+            :func:`~manipagents.trainers.apply_overrides`).
+        source: an opened dataset (default: ``load_lerobot(config.dataset)``).
+        env_factory: ``env_factory(parts) -> EnvBase`` building the batched evaluation
+            env (default: ``config.env`` through :func:`make_eval_env`; rollouts are
+            skipped when there is no env and ``eval.every_epochs`` is 0).
+        callbacks: called as ``callback(trainer, epoch, metrics)`` after every epoch.
+        checkpoint: a loaded checkpoint to continue from (see :func:`resume`).
+        run_dir: the run folder (default: a new ``output_dir/run_name/<timestamp>``).
+
+    Runs data-parallel when launched by ``torchrun`` (see
+    :mod:`manipagents.trainers.distributed`).
+    """
+    context, device = init_distributed(config.device)
+    device = device or torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if config.train.num_threads is not None:
+        torch.set_num_threads(config.train.num_threads)
+    source = source if source is not None else _load_source(config)
+    if config.env is None:
+        env_meta = getattr(source, "meta", {}).get("env", {})
+        if env_meta.get("name"):
+            config = apply_overrides(config, [f"env={env_meta['name']}"])
+    names = observation_keys(config, source)
+    spec = data_spec(source, names)
+    seed_everything(config.seed)
+    parts = build_algorithm(config, spec, source)
+    parts.loss.to(device)
+    context.broadcast_module(parts.loss)
+    seed_everything(derive_seed(config.seed, 0, context.rank))
+    normalizer = make_normalizer(config, source, spec)
+    train_buffer, valid_buffer, generators = _replay_buffers(config, parts, source, context.rank, device)
+    if normalizer is not None:
+        normalizer.to(device)
+        train_buffer.append_transform(normalizer)
+        if valid_buffer is not None:
+            valid_buffer.append_transform(normalizer)
+
+    folder = None
+    logger = RunLogger(None)
+    if context.is_main:
+        folder = Path(run_dir) if run_dir is not None else _run_dir(config)
+        folder.mkdir(parents=True, exist_ok=True)
+        save_config(config, folder / "config.json")
+        backend = make_logger(config.logging.backend, exp_name="logs", log_dir=folder, project=config.logging.project)
+        logger = RunLogger(backend, folder / "learning_curves.png" if config.logging.plot else None)
+        if checkpoint is None:
+            logger.log_hparams(config_to_dict(config))
+
+    wants_rollouts = config.eval.every_epochs > 0 and context.is_main
+    if wants_rollouts and env_factory is None and config.env is None:
+        raise ValueError(
+            "no evaluation env: set env=... (e.g. env=Lift), or eval.every_epochs=0 to train without rollouts"
+        )
+    factory = video_factory = None
+    if wants_rollouts and env_factory is not None:
+        factory = lambda: env_factory(parts)  # noqa: E731
+    elif wants_rollouts:
+        image_size = _image_size(spec)
+        factory = lambda: make_eval_env(  # noqa: E731
+            config, parts, num_envs=config.eval.num_envs, obs_mode=config.obs_mode,
+            seed=derive_seed(config.seed, 4), image_size=image_size or 84,
+        )
+        if config.eval.video:
+            video_factory = lambda: make_eval_env(  # noqa: E731
+                config, parts, num_envs=1, obs_mode="all", seed=derive_seed(config.seed, 5),
+                image_size=image_size or config.eval.video_size,
+            )
+
+    trainer = OfflineTrainer(
+        config,
+        parts,
+        spec,
+        train_buffer=train_buffer,
+        valid_buffer=valid_buffer,
+        generators=generators,
+        normalizer=normalizer,
+        env_factory=factory,
+        video_env_factory=video_factory,
+        run_dir=folder,
+        logger=logger,
+        context=context,
+        device=device,
+        callbacks=callbacks,
+    )
+    if checkpoint is not None:
+        trainer.load_state_dict(checkpoint)
+    try:
+        return trainer.fit()
+    finally:
+        trainer.close()
+        context.shutdown()
+
+
+def resume(
+    run: str | Path,
+    *,
+    overrides: Sequence[str] = (),
+    source: Any = None,
+    env_factory: Callable[[AlgorithmParts], EnvBase] | None = None,
+    callbacks: Sequence[Callback] = (),
+) -> TrainResult:
+    """Continue an interrupted run from its ``last`` checkpoint.
+
+    Args:
+        run: the run folder (holding ``checkpoints/last.pt``) or a checkpoint file.
+        overrides: ``key=value`` changes on top of the saved config (e.g.
+            ``train.num_epochs=3000`` to train longer).
+        source, env_factory, callbacks: as in :func:`train`.
+    """
+    run = Path(run)
+    path = run / "checkpoints" / "last.pt" if run.is_dir() else run
+    payload = load_checkpoint(path)
+    config = apply_overrides(config_from_dict(payload["config"]), overrides)
+    run_dir = path.parent.parent
+    return train(config, source=source, env_factory=env_factory, callbacks=callbacks, checkpoint=payload, run_dir=run_dir)
+
+
+@dataclass
+class LoadedPolicy:
+    """A trained policy rebuilt from a checkpoint, ready for rollouts.
+
+    Attributes:
+        policy: the rollout policy in ``eval()`` mode (normalisation included).
+        parts: the algorithm's parts (``parts.env_transforms`` must be added to the env).
+        config: the run's config.
+        epoch: the epoch the checkpoint was written at.
+        spec: the observation/action specs the networks were built for.
+    """
+
+    policy: RolloutPolicy
+    parts: AlgorithmParts
+    config: TrainConfig
+    epoch: int
+    spec: dict[str, Any]
+
+    def make_env(self, num_envs: int = 1, *, seed: int = 0) -> EnvBase:
+        """The run's evaluation env with the transforms this policy needs."""
+        spec = DataSpec.from_dict(self.spec)
+        return make_eval_env(
+            self.config, self.parts, num_envs=num_envs, obs_mode=self.config.obs_mode, seed=seed,
+            image_size=_image_size(spec) or 84,
+        )
+
+
+def load_policy(path: str | Path, *, device: str | torch.device = "cpu") -> LoadedPolicy:
+    """Rebuild the networks of a checkpoint from its config and specs (no dataset needed)."""
+    payload = load_checkpoint(path, device)
+    config = config_from_dict(payload["config"])
+    parts = build_algorithm(config, DataSpec.from_dict(payload["specs"]), None)
+    parts.loss.load_state_dict(payload["model"])
+    parts.loss.to(device)
+    parts.policy.eval()
+    normalizer = normalizer_from_state(payload["normalizer"])
+    if normalizer is not None:
+        normalizer.to(device)
+    policy = RolloutPolicy(parts.policy, normalizer=normalizer, device=device)
+    return LoadedPolicy(policy=policy, parts=parts, config=config, epoch=int(payload["epoch"]), spec=payload["specs"])

@@ -1,0 +1,56 @@
+"""A small synthetic dataset with the attributes the trainer reads from a ``LeRobotSource``."""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+from manipagents.data.normalize import compute_stats
+from manipagents.data.splits import make_splits
+
+OBS_SHAPES = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
+
+
+class SyntheticSource:
+    """``num_episodes`` episodes of ``length`` frames whose action is a fixed smooth
+    function of the observation (so a policy can learn it), with a 90/10 split."""
+
+    def __init__(self, num_episodes: int = 20, length: int = 30, seed: int = 0, action_dim: int = 7):
+        g = torch.Generator().manual_seed(seed)
+        lengths = torch.full((num_episodes,), length, dtype=torch.long)
+        n = int(lengths.sum())
+        self.root = "synthetic"
+        self.episode_lengths = lengths
+        self.episode_starts = torch.cumsum(lengths, 0) - lengths
+        self.num_episodes = num_episodes
+        self.num_frames = n
+        episode = torch.repeat_interleave(torch.arange(num_episodes), lengths)
+        frame = torch.arange(n) - self.episode_starts[episode]
+        last = frame == lengths[episode] - 1
+        self.next_index = torch.where(last, torch.arange(n), torch.arange(n) + 1)
+        obs = {k: torch.randn(n, d, generator=g) for k, d in OBS_SHAPES.items()}
+        flat = torch.cat([obs[k] for k in sorted(obs)], -1)
+        weight = torch.randn(flat.shape[-1], action_dim, generator=g) / flat.shape[-1] ** 0.5
+        action = torch.tanh(flat @ weight)
+        self._td = TensorDict(
+            {
+                "observation": obs,
+                "action": action,
+                "episode": episode,
+                "frame_index": frame,
+                "is_init": (frame == 0).unsqueeze(-1),
+                "next": {
+                    "reward": last.float().unsqueeze(-1),
+                    "done": last.unsqueeze(-1),
+                    "terminated": last.unsqueeze(-1),
+                },
+            },
+            batch_size=[n],
+        )
+        self.splits = make_splits(num_episodes, None, seed=0)
+        self.filter_keys = {"first_half": list(range(num_episodes // 2))}
+        self.stats = compute_stats(self._td, [("observation", k) for k in OBS_SHAPES] + ["action"])
+        self.meta = {}
+
+    def as_tensordict(self) -> TensorDict:
+        return self._td
