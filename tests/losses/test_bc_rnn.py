@@ -58,8 +58,9 @@ def test_masked_nll_matches_hand_computation():
         D.Categorical(logits=params["logits"]), D.Independent(D.Normal(params["loc"], params["scale"]), 1)
     ).log_prob(data["action"])
     out = BCRNNLoss(actor)(data)
-    torch.testing.assert_close(out["loss_actor"], -_hand_masked_mean(log_prob, data["mask"][..., 0]), atol=1e-5, rtol=0)
-    torch.testing.assert_close(out["log_likelihood"], _hand_masked_mean(log_prob, data["mask"][..., 0]), atol=1e-5, rtol=0)
+    expected = _hand_masked_mean(log_prob, data["mask"][..., 0])
+    torch.testing.assert_close(out["loss_actor"], -expected, atol=1e-5, rtol=0)
+    torch.testing.assert_close(out["log_likelihood"], expected, atol=1e-5, rtol=0)
 
 
 def test_padded_steps_do_not_reach_the_gradient():
@@ -94,7 +95,8 @@ def test_window_starts_and_validation_mode():
     assert not torch.allclose(loss(data.clone().set("is_init", restart))["loss_actor"], reference)
     actor.eval()
     torch.testing.assert_close(loss(data)["loss_actor"], reference)
-    assert torch.all(actor.get_dist_params(data[:, 0].clone().set("is_init", first_only[:, 0]))["scale"] == LOW_NOISE_STD)
+    acting = actor.get_dist_params(data[:, 0].clone().set("is_init", first_only[:, 0]))
+    assert torch.all(acting["scale"] == LOW_NOISE_STD)
 
 
 def test_bad_inputs_are_reported():

@@ -14,6 +14,8 @@ OBS = ("observation", "state")
 SHAPES = {OBS: (1,)}
 GAMMA = 0.9
 
+pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
+
 
 def linear_critic(weight, bias=0.0):
     """``Q(s, a) = weight . [s, a] + bias`` for a 1-d state."""
@@ -194,10 +196,10 @@ def test_rejects_unknown_sampler():
 
 
 def two_step_chain(n):
-    """State 0: a=+0.5 → state 1 (r=0); a=-0.5 → end (r=0.5). State 1: a=+0.5 → r=1, a=-0.5 → r=0; both end."""
+    """State 0: a=+0.8 → state 1 (r=0); a=-0.8 → end (r=0.5). State 1: a=+0.8 → r=1, a=-0.8 → r=0; both end."""
     state = torch.randint(0, 2, (n, 1)).float()
     sign = torch.randint(0, 2, (n, 1)).float() * 2 - 1
-    action = 0.5 * sign + 0.05 * torch.randn(n, 1)
+    action = 0.8 * sign + 0.05 * torch.randn(n, 1)
     good = sign > 0
     start = state == 0
     reward = torch.where(start, torch.where(good, 0.0, 0.5), torch.where(good, 1.0, 0.0))
@@ -216,7 +218,7 @@ def test_learns_the_better_dataset_action_of_a_two_step_chain(with_actor):
     vae = VAE(1, SHAPES, latent_dim=2, encoder_dims=(32, 32), decoder_dims=(32, 32), output_squash="tanh")
     critics = QEnsemble([QNetwork(SHAPES, 1, hidden_dims=(32, 32)) for _ in range(2)])
     actor = PerturbationActor(SHAPES, 1, hidden_dims=(32,)) if with_actor else None
-    loss = BCQLoss(vae, critics, actor, kl_weight=0.5, gamma=0.99)
+    loss = BCQLoss(vae, critics, actor, kl_weight=0.05, gamma=0.99)
     updater = SoftUpdate(loss, tau=0.05)
     optimizers = [
         torch.optim.Adam(loss.action_sampler_params.values(True, True), lr=3e-3),
@@ -235,6 +237,6 @@ def test_learns_the_better_dataset_action_of_a_two_step_chain(with_actor):
         updater.step()
     policy = ArgmaxQPolicy(vae, critics, actor, num_samples=100)
     actions = policy(TensorDict({OBS: torch.tensor([[0.0], [1.0]]).repeat(20, 1)}, [40]))["action"]
-    assert (actions > 0.25).all(), actions.flatten()
-    q_start = critics(TensorDict({OBS: torch.zeros(1, 1)}, [1]), torch.tensor([[0.5]]), member=0)
+    assert (actions > 0.4).all(), actions.flatten()
+    q_start = critics(TensorDict({OBS: torch.zeros(1, 1)}, [1]), torch.tensor([[0.8]]), member=0)
     assert abs(q_start.item() - 0.99) < 0.15

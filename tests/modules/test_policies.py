@@ -75,9 +75,10 @@ def test_image_actor_with_encoder_options():
         rnn={"num_layers": 1},
         encoder_kwargs={"image_core": "shallow_conv", "crop_size": 76},
     )
-    lstm = actor.module[0].module[1].lstm
+    lstm = actor.module[0].module[1].rnn
     assert lstm.hidden_size == 1000  # Table 9 default for image observations
-    data = TensorDict({EEF: torch.randn(2, 5, 3), AGENT: torch.randint(0, 256, (2, 5, 84, 84, 3), dtype=torch.uint8)}, [2, 5])
+    images = torch.randint(0, 256, (2, 5, 84, 84, 3), dtype=torch.uint8)
+    data = TensorDict({EEF: torch.randn(2, 5, 3), AGENT: images}, [2, 5])
     data["is_init"] = torch.zeros(2, 5, 1, dtype=torch.bool)
     with set_recurrent_mode(True):
         assert actor(data)["action"].shape == (2, 5, 7)

@@ -4,7 +4,7 @@ from tensordict import TensorDict
 from torchrl.envs.utils import step_mdp
 from torchrl.modules import GRUModule, LSTMModule
 
-from manipagents.modules import make_actor, make_recurrent_core, set_recurrent_mode
+from manipagents.modules import RecurrentCore, make_actor, set_recurrent_mode
 
 OBS = ("observation", "robot0_eef_pos")
 
@@ -38,10 +38,35 @@ def test_window_mode_equals_step_by_step_unroll(kind):
     torch.testing.assert_close(unreset[1, :4], expected[1, :4])
 
 
-def test_make_recurrent_core_kinds_and_sizes():
-    lstm = make_recurrent_core(10)
-    assert isinstance(lstm, LSTMModule) and lstm.lstm.hidden_size == 400 and lstm.lstm.num_layers == 2
-    gru = make_recurrent_core(10, hidden_size=16, num_layers=1, kind="gru")
-    assert isinstance(gru, GRUModule) and gru.gru.hidden_size == 16
+@pytest.mark.parametrize("kind", ["lstm", "gru"])
+def test_core_matches_torchrl_rnn_modules(kind):
+    """Same weights, same windows (with an inner reset) and same steps as TorchRL's modules."""
+    ours = RecurrentCore(4, hidden_size=6, num_layers=2, kind=kind, in_key="x", out_key="y")
+    reference_cls = LSTMModule if kind == "lstm" else GRUModule
+    reference = reference_cls(input_size=4, hidden_size=6, num_layers=2, in_key="x", out_key="y")
+    getattr(reference, kind).load_state_dict(ours.rnn.state_dict())
+    is_init = torch.zeros(2, 3, 5, 1, dtype=torch.bool)
+    is_init[..., 0, :] = True
+    is_init[1, 2, 3] = True
+    window = TensorDict({"x": torch.randn(2, 3, 5, 4), "is_init": is_init}, [2, 3, 5])
+    with set_recurrent_mode(True):
+        torch.testing.assert_close(ours(window.clone())["y"], reference(window.clone())["y"])
+    state = torch.randn(2, 3, 2, 6)
+    step = TensorDict({"x": torch.randn(2, 3, 4), "is_init": is_init[..., 1, :]}, [2, 3])
+    step.update({key: state for key in ours.state_keys})
+    step["is_init"][0, 1] = True
+    mine, theirs = ours(step.clone()), reference(step.clone())
+    for key in ours.out_keys:
+        torch.testing.assert_close(mine[key], theirs[key])
+    assert ours.make_tensordict_primer().primers[ours.state_keys[0]].shape == (2, 6)
+
+
+def test_core_options_and_errors():
+    lstm = RecurrentCore(10)
+    assert lstm.rnn.hidden_size == 400 and lstm.rnn.num_layers == 2
+    assert lstm.state_keys == ["recurrent_state_h", "recurrent_state_c"]
+    assert RecurrentCore(10, kind="gru", state_key="goal_state").state_keys == ["goal_state"]
     with pytest.raises(ValueError, match="transformer"):
-        make_recurrent_core(10, kind="transformer")
+        RecurrentCore(10, kind="transformer")
+    with pytest.raises(KeyError, match="InitTracker"):
+        lstm(TensorDict({"embedding": torch.zeros(2, 10)}, [2]))

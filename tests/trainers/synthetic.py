@@ -7,15 +7,19 @@ from tensordict import TensorDict
 
 from manipagents.data.normalize import compute_stats
 from manipagents.data.splits import make_splits
+from manipagents.trainers.config import apply_overrides
+from manipagents.trainers.presets import get_preset
 
 OBS_SHAPES = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
+IMAGE_SIZE = 24
 
 
 class SyntheticSource:
     """``num_episodes`` episodes of ``length`` frames whose action is a fixed smooth
-    function of the observation (so a policy can learn it), with a 90/10 split."""
+    function of the low-dim observation (so a policy can learn it), with a 90/10 split.
+    ``images=True`` adds a small uint8 ``("observation", "images", "agentview")`` camera."""
 
-    def __init__(self, num_episodes: int = 20, length: int = 30, seed: int = 0, action_dim: int = 7):
+    def __init__(self, num_episodes: int = 20, length: int = 30, seed: int = 0, images: bool = False):
         g = torch.Generator().manual_seed(seed)
         lengths = torch.full((num_episodes,), length, dtype=torch.long)
         n = int(lengths.sum())
@@ -30,8 +34,12 @@ class SyntheticSource:
         self.next_index = torch.where(last, torch.arange(n), torch.arange(n) + 1)
         obs = {k: torch.randn(n, d, generator=g) for k, d in OBS_SHAPES.items()}
         flat = torch.cat([obs[k] for k in sorted(obs)], -1)
-        weight = torch.randn(flat.shape[-1], action_dim, generator=g) / flat.shape[-1] ** 0.5
+        weight = torch.randn(flat.shape[-1], 7, generator=g) / flat.shape[-1] ** 0.5
         action = torch.tanh(flat @ weight)
+        if images:
+            obs["images"] = {
+                "agentview": torch.randint(0, 256, (n, IMAGE_SIZE, IMAGE_SIZE, 3), generator=g, dtype=torch.uint8)
+            }
         self._td = TensorDict(
             {
                 "observation": obs,
@@ -54,3 +62,22 @@ class SyntheticSource:
 
     def as_tensordict(self) -> TensorDict:
         return self._td
+
+
+def tiny_config(preset: str, tmp_path, *overrides: str):
+    """``preset`` shrunk to test size: small networks, few short epochs, no rollouts."""
+    small = "algo.rnn.hidden_size=16" if preset.startswith("bc_rnn") else "algo.actor.mlp_dims=[16]"
+    return apply_overrides(
+        get_preset(preset),
+        [
+            small,
+            "train.num_epochs=4",
+            "train.steps_per_epoch=5",
+            "train.batch_size=8",
+            "train.validation_batches=2",
+            "eval.every_epochs=0",
+            "logging.progress=false",
+            f"output_dir={tmp_path}",
+            *overrides,
+        ],
+    )

@@ -38,21 +38,23 @@ import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
 from .errors import DatasetError
-from .format import DatasetLayout, FeatureSpec, stats_to_json
+from .format import DatasetLayout, stats_to_json
+from .sidecar import SIDECAR_PATH
 
 __all__ = [
     "CACHE_FORMAT",
+    "MANIFEST",
     "resolve_cache_dir",
     "fingerprint",
+    "entry_name",
     "build_cache",
+    "read_manifest",
     "load_cache",
     "build_dropped",
-    "MANIFEST",
 ]
 
 CACHE_FORMAT = 1
 MANIFEST = "manifest.json"
-SIDECAR_NAME = "manipagents.json"
 _FINGERPRINT_DIRS = ("meta", "data", "videos", "images")
 _SIGNALS = {
     "next.reward": torch.float32,
@@ -89,7 +91,7 @@ def fingerprint(root: Path) -> str:
             files += [Path(dirpath) / f for f in filenames if not f.startswith(".")]
     for path in sorted(files):
         rel = path.relative_to(root).as_posix()
-        if rel == f"meta/{SIDECAR_NAME}":
+        if rel == SIDECAR_PATH:
             continue
         st = path.stat()
         h.update(rel.encode() + b"\0")
@@ -101,6 +103,7 @@ def fingerprint(root: Path) -> str:
 
 
 def entry_name(root: Path, key: str) -> str:
+    """Cache folder name of the dataset ``root`` with content key ``key``."""
     return f"{re.sub(r'[^A-Za-z0-9_.-]+', '_', root.resolve().name) or 'dataset'}-{key}"
 
 
@@ -118,9 +121,7 @@ class _Converter:
         self.lengths = np.array([e.length for e in layout.episodes], dtype=np.int64)
         self.starts = np.concatenate([[0], np.cumsum(self.lengths)[:-1]]).astype(np.int64)
         self.n = int(self.lengths.sum())
-        self.features = {
-            n: f for n, f in self.info.features.items() if f.dtype != "string"
-        }
+        self.features = {n: f for n, f in self.info.features.items() if f.dtype != "string"}
 
     # storage ---------------------------------------------------------------
     def _template(self) -> TensorDict:
@@ -184,9 +185,11 @@ class _Converter:
 
         columns = [n for n in self.info.column_features if n in self.features]
         has_images = any(self.features[n].dtype == "image" for n in columns)
+        by_file: dict[Path, list] = {}
+        for ep in self.layout.episodes:
+            by_file.setdefault(ep.data_file, []).append(ep)
         row = 0
-        for path in self.layout.data_files:
-            eps = [e for e in self.layout.episodes if e.data_file == path]
+        for path, eps in by_file.items():
             expected = sum(e.length for e in eps)
             try:
                 pf = pq.ParquetFile(path)
@@ -328,6 +331,8 @@ def build_cache(
     """Convert ``layout`` into ``entry`` (a cache folder), atomically."""
     from tqdm.auto import tqdm
 
+    if not layout.episodes:
+        raise DatasetError(f"{layout.info.root}: the dataset holds no episode")
     entry.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{entry.name}.", dir=entry.parent))
     try:

@@ -78,11 +78,13 @@ def convert_robomimic(
                 group = data[demo]
                 frames = {}
                 for name, (path, spec) in columns.items():
-                    if path not in group:
+                    try:
+                        values = group[path][()]
+                    except KeyError:
                         raise DatasetError(
                             f"{in_hdf5}:data/{demo} has no {path!r} (data/{demos[0]} has it)"
-                        )
-                    frames[name] = _as_feature(group[path][()], spec)
+                        ) from None
+                    frames[name] = _as_feature(values, spec)
                 writer.add_episode(frames, task=task, info={"demo": demo})
             masks = _masks(f, demos, in_hdf5)
             splits = {"train": masks.pop("train"), "valid": masks.pop("valid")} if {"train", "valid"} <= set(masks) else None

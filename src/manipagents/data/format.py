@@ -288,11 +288,6 @@ class DatasetLayout:
     tasks: dict[int, str]
     stats: dict[str, dict[str, np.ndarray]]
 
-    @property
-    def data_files(self) -> list[Path]:
-        """The parquet files, each once, in storage order."""
-        return list(dict.fromkeys(ep.data_file for ep in self.episodes))
-
 
 def stats_from_json(raw: Any, where: str) -> dict[str, dict[str, np.ndarray]]:
     """Cast a ``stats.json``-style ``{feature: {stat: nested list}}`` to numpy arrays."""

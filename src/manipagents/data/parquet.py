@@ -82,8 +82,11 @@ def column_to_numpy(arr: pa.Array | pa.ChunkedArray, spec: FeatureSpec, path: Pa
     for size in dims:
         if values.null_count:
             break
-        lengths = pc.list_value_length(values).to_numpy(zero_copy_only=False)
-        if len(lengths) and (lengths.min() != size or lengths.max() != size):
+        if pa.types.is_fixed_size_list(values.type):
+            lengths = np.array([values.type.list_size])
+        else:
+            lengths = pc.list_value_length(values).to_numpy(zero_copy_only=False)
+        if len(values) and (lengths.min() != size or lengths.max() != size):
             bad = int(np.flatnonzero(lengths != size)[0])
             raise DatasetError(
                 f"{path}: feature {spec.name!r} is declared with shape {spec.shape} in "

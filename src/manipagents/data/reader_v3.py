@@ -35,12 +35,13 @@ log = logging.getLogger(__name__)
 def read_layout_v3(info: DatasetInfo) -> DatasetLayout:
     """Read the episode metadata of a v3.0 dataset and check it against ``info.json``."""
     root = info.root
-    columns = ["episode_index", "length", "tasks", "data/chunk_index", "data/file_index",
+    columns = ["episode_index", "length", "data/chunk_index", "data/file_index",
                "dataset_from_index", "dataset_to_index"]
     for key in info.video_features:
         columns += [f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
-    table = _read_episode_tables(root, columns)
-    rows = {c: table.column(c).to_pylist() for c in columns}
+    table = _read_episode_tables(root, columns, optional=["tasks"])
+    rows = {c: table.column(c).to_pylist() for c in table.column_names}
+    rows.setdefault("tasks", [()] * table.num_rows)
     num = table.num_rows
     if num != info.total_episodes:
         raise DatasetError(
@@ -82,7 +83,7 @@ def read_layout_v3(info: DatasetInfo) -> DatasetLayout:
     return DatasetLayout(info, episodes, read_tasks_parquet(root / TASKS_PATH), _read_stats(root))
 
 
-def _read_episode_tables(root: Path, columns: list[str]) -> pa.Table:
+def _read_episode_tables(root: Path, columns: list[str], optional: list[str]) -> pa.Table:
     files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
     if not files:
         raise DatasetError(
@@ -98,7 +99,7 @@ def _read_episode_tables(root: Path, columns: list[str]) -> pa.Table:
         missing = [c for c in columns if c not in schema.names]
         if missing:
             raise DatasetError(f"{path}: episode metadata lacks column(s) {missing}")
-        tables.append(pq.read_table(path, columns=columns))
+        tables.append(pq.read_table(path, columns=columns + [c for c in optional if c in schema.names]))
     return pa.concat_tables(tables, promote_options="permissive")
 
 

@@ -28,7 +28,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tensordict import is_tensor_collection
 
-from .episode_stats import aggregate_stats, feature_stats
+from .episode_stats import aggregate_stats, episode_stats
 from .errors import DatasetError, suggest
 from .format import DEFAULT_FEATURES, INFO_PATH, STATS_PATH, VISUAL_DTYPES, FeatureSpec, parse_feature, stats_to_json
 from .keys import key_to_feature
@@ -103,8 +103,7 @@ class LeRobotWriter:
         self.episode_info: list[dict[str, Any]] = []
         self.episode_stats: list[dict[str, dict[str, np.ndarray]]] = []
         self.num_frames = 0
-        self._data = _FileRoller(self.data_limit)
-        self._parquet: pq.ParquetWriter | None = None
+        self._data = _ParquetSink(self.tmp, self.data_limit)
         self._videos = {k: _FileRoller(self.video_limit) for k in self.video_features}
         self._encoders: dict[str, Any] = {}
         self._video_info: dict[str, dict] = {}
@@ -170,7 +169,7 @@ class LeRobotWriter:
         for key in self.video_features:
             meta.update(self._write_video(key, values[key]))
         meta["dataset_from_index"], meta["dataset_to_index"] = self.num_frames, self.num_frames + length
-        stats = {n: feature_stats(values[n], visual=self.specs[n].is_visual) for n in self.specs}
+        stats = episode_stats(values, {n for n, spec in self.specs.items() if spec.is_visual})
         for name, s in stats.items():
             for k, v in s.items():
                 meta[f"stats/{name}/{k}"] = v.tolist()
@@ -221,15 +220,7 @@ class LeRobotWriter:
             columns.append(arr)
             fields.append(pa.field(name, arr.type))
         table = pa.Table.from_arrays(columns, schema=pa.schema(fields))
-        if self._data.roll(table.nbytes) and self._parquet is not None:
-            self._parquet.close()
-            self._parquet = None
-        chunk, file = self._data.position
-        if self._parquet is None:
-            path = self.tmp / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=file)
-            path.parent.mkdir(parents=True, exist_ok=True)
-            self._parquet = pq.ParquetWriter(path, table.schema, compression="snappy")
-        self._parquet.write_table(table)
+        chunk, file = self._data.append(table)
         return {"data/chunk_index": chunk, "data/file_index": file}
 
     def _write_video(self, key: str, frames: np.ndarray) -> dict[str, Any]:
@@ -299,8 +290,7 @@ class LeRobotWriter:
                 bad = [e for e in members if not 0 <= e < num]
                 if bad:
                     raise DatasetError(f"{what}[{name!r}] holds positions {bad[:5]} outside 0..{num - 1}")
-        if self._parquet is not None:
-            self._parquet.close()
+        self._data.close()
         for key in list(self._encoders):
             self._close_video(key)
         self._write_episodes()
@@ -320,8 +310,7 @@ class LeRobotWriter:
 
     def abort(self) -> None:
         """Discard everything written so far."""
-        if self._parquet is not None:
-            self._parquet.close()
+        self._data.close()
         for encoder in self._encoders.values():
             encoder.close()
         self._encoders.clear()
@@ -383,6 +372,57 @@ class LeRobotWriter:
             "video_path": DEFAULT_VIDEO_PATH if self.video_features else None,
             "features": features,
         }
+
+
+class _ParquetSink:
+    """Appends episode tables to ``data/chunk-XXX/file-XXX.parquet`` files.
+
+    Episodes are buffered into row groups of about ``ROW_GROUP_BYTES`` (one parquet write
+    per episode would dominate the cost of small episodes); a new file starts once the
+    current one holds more than ``limit`` bytes.
+    """
+
+    ROW_GROUP_BYTES = 16 * 2**20
+
+    def __init__(self, root: Path, limit: float) -> None:
+        self.root = root
+        self.roller = _FileRoller(limit)
+        self.writer: pq.ParquetWriter | None = None
+        self.pending: list[pa.Table] = []
+        self.pending_bytes = 0
+        self.position = self.roller.position  # (chunk, file) of the file being filled
+
+    def append(self, table: pa.Table) -> tuple[int, int]:
+        """Queue one episode's rows; returns the (chunk, file) index they land in."""
+        nbytes = table.nbytes
+        if self.roller.roll(nbytes):
+            self.close()
+            self.position = self.roller.position
+        self.pending.append(table)
+        self.pending_bytes += nbytes
+        if self.pending_bytes >= self.ROW_GROUP_BYTES:
+            self._flush()
+        return self.position
+
+    def _flush(self) -> None:
+        if not self.pending:
+            return
+        if self.writer is None:
+            chunk, file = self.position
+            path = self.root / DEFAULT_DATA_PATH.format(chunk_index=chunk, file_index=file)
+            path.parent.mkdir(parents=True, exist_ok=True)
+            schema = self.pending[0].schema
+            # dictionary pages pay off for integer columns (indices) but not for floats
+            integers = [f.name for f in schema if pa.types.is_integer(f.type) or pa.types.is_boolean(f.type)]
+            self.writer = pq.ParquetWriter(path, schema, compression="snappy", use_dictionary=integers)
+        self.writer.write_table(pa.concat_tables(self.pending))
+        self.pending, self.pending_bytes = [], 0
+
+    def close(self) -> None:
+        self._flush()
+        if self.writer is not None:
+            self.writer.close()
+            self.writer = None
 
 
 class _FileRoller:

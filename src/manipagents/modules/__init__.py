@@ -2,6 +2,18 @@
 
 from torchrl.modules import set_recurrent_mode
 
+from manipagents.modules.critics import (
+    ActionSampler,
+    ArgmaxQPolicy,
+    PerturbationActor,
+    PolicySampler,
+    QEnsemble,
+    QNetwork,
+    bellman_target,
+    cat_broadcast,
+    evaluation_mode,
+    make_qvalue_ensemble,
+)
 from manipagents.modules.crop import CropRandomizer, center_crop, crop_images, random_crop
 from manipagents.modules.distributions import GMM
 from manipagents.modules.encoders import IMAGE_CORES, ObservationEncoder, ResNet18Conv, ShallowConv, VisualCore
@@ -14,10 +26,13 @@ from manipagents.modules.policies import (
     is_recurrent,
     make_actor,
 )
-from manipagents.modules.recurrent import RECURRENT_KINDS, make_recurrent_core
+from manipagents.modules.recurrent import RECURRENT_KINDS, RecurrentCore
 from manipagents.modules.spatial_softmax import SpatialSoftmax
+from manipagents.modules.vae import PRIORS, VAE
 
 __all__ = [
+    "ActionSampler",
+    "ArgmaxQPolicy",
     "CropRandomizer",
     "DeterministicActor",
     "DeterministicHead",
@@ -28,18 +43,28 @@ __all__ = [
     "IMAGE_CORES",
     "LOW_NOISE_STD",
     "ObservationEncoder",
+    "PRIORS",
+    "PerturbationActor",
+    "PolicySampler",
+    "QEnsemble",
+    "QNetwork",
     "RECURRENT_KINDS",
     "RNNHorizonPolicy",
+    "RecurrentCore",
     "ResNet18Conv",
     "ShallowConv",
     "SpatialSoftmax",
     "StochasticActor",
+    "VAE",
     "VisualCore",
+    "bellman_target",
+    "cat_broadcast",
     "center_crop",
     "crop_images",
+    "evaluation_mode",
     "is_recurrent",
     "make_actor",
-    "make_recurrent_core",
+    "make_qvalue_ensemble",
     "random_crop",
     "set_low_noise_eval",
     "set_recurrent_mode",

@@ -189,7 +189,6 @@ class ObservationEncoder(nn.Module):
         if len(obs) != len(self.in_keys):
             raise ValueError(f"ObservationEncoder expects {len(self.in_keys)} inputs ({self.in_keys}), got {len(obs)}")
         features = []
-        lead = None
         for key, value in zip(self.low_dim_keys, obs):
             lead = self._check(key, value)
             features.append(value.reshape(*lead, -1).to(torch.float32))

@@ -26,7 +26,7 @@ from torchrl.modules import GRUModule, IndependentNormal, LSTMModule, Probabilis
 from manipagents.modules.distributions import GMM
 from manipagents.modules.encoders import ObservationEncoder
 from manipagents.modules.heads import DeterministicHead, GaussianHead, GMMHead
-from manipagents.modules.recurrent import make_recurrent_core
+from manipagents.modules.recurrent import RecurrentCore
 
 __all__ = [
     "DeterministicActor",
@@ -39,14 +39,15 @@ __all__ = [
 
 HEADS = ("gmm", "gaussian", "deterministic")
 _RNN_OPTIONS = ("hidden_size", "num_layers", "kind")
+_CORES = (RecurrentCore, LSTMModule, GRUModule)
 
 
-def _recurrent_cores(module: nn.Module) -> list[LSTMModule | GRUModule]:
-    return [m for m in module.modules() if isinstance(m, (LSTMModule, GRUModule))]
+def _recurrent_cores(module: nn.Module) -> list[nn.Module]:
+    return [m for m in module.modules() if isinstance(m, _CORES)]
 
 
 def is_recurrent(module: nn.Module) -> bool:
-    """Whether ``module`` contains a recurrent core (an ``LSTMModule`` or ``GRUModule``)."""
+    """Whether ``module`` contains a recurrent core (ours, or TorchRL's ``LSTMModule`` / ``GRUModule``)."""
     return bool(_recurrent_cores(module))
 
 
@@ -142,7 +143,7 @@ def make_actor(
         if unknown:
             raise ValueError(f"unknown rnn options {sorted(unknown)}: expected some of {_RNN_OPTIONS}")
         options = {"hidden_size": 1000 if encoder.image_keys else 400, "num_layers": 2, "kind": "lstm", **rnn}
-        modules.append(make_recurrent_core(feature_dim, **options, in_key=features, out_key="rnn_output"))
+        modules.append(RecurrentCore(feature_dim, **options, in_key=features, out_key="rnn_output"))
         features, feature_dim = "rnn_output", int(options["hidden_size"])
 
     if head == "deterministic":

@@ -59,7 +59,12 @@ def run_train(args: argparse.Namespace) -> int:
         return 0
     if args.config is None:
         raise SystemExit("give a preset or config file (manipagents train --list-presets), or --resume RUN")
-    config = resolve_config(args.config, overrides)
+    from .config import ConfigError
+
+    try:
+        config = resolve_config(args.config, overrides)
+    except ConfigError as error:
+        raise SystemExit(f"manipagents train: {error}") from None
     if args.print_config:
         print(json.dumps(config_to_dict(config), indent=2))
         return 0

@@ -477,8 +477,6 @@ def make_eval_env(
     Episodes end at the rollout horizon (``eval.horizon`` or robomimic Table 5) and, with
     ``eval.terminate_on_success``, at the first success.
     """
-    from torchrl.envs import Compose, TransformedEnv
-
     from manipagents.envs import make_env
 
     horizon = config.eval.horizon or rollout_horizon(config.env, config.dataset_type)
@@ -492,8 +490,8 @@ def make_eval_env(
         image_size=image_size,
         terminate_on_success=config.eval.terminate_on_success,
     )
-    if parts.env_transforms:
-        env = TransformedEnv(env, Compose(*[t.clone() for t in parts.env_transforms]))
+    for transform in parts.env_transforms:
+        env.append_transform(transform.clone())
     return env
 
 

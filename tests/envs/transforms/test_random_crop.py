@@ -79,6 +79,18 @@ def test_specs_are_cropped_and_pass_check_env_specs():
     check_env_specs(env)
 
 
+def test_channels_first_images():
+    from torchrl.envs import Compose, PermuteTransform
+
+    to_chw = PermuteTransform((-1, -3, -2), in_keys=[IMAGE])
+    env = TransformedEnv(ToyEnv(image_size=12), Compose(to_chw, RandomCrop([IMAGE], 8, channels_last=False)))
+    assert env.observation_spec[IMAGE].shape == (3, 8, 8)
+    check_env_specs(env)
+    images = env.rollout(30)["next", *IMAGE]
+    assert_exact_crops(images.movedim(-3, -1), 8)
+    assert len(offsets(images.movedim(-3, -1))[0].unique()) > 1
+
+
 def test_out_keys_keep_the_full_image():
     out = ("observation", "images", "agentview_crop")
     env = TransformedEnv(ToyEnv(image_size=12), RandomCrop([IMAGE], size=8, out_keys=[out]))
@@ -113,6 +125,20 @@ def test_replay_buffer_batches_get_independent_crops_per_sample_and_step():
     assert torch.equal(RandomCrop([IMAGE], size=8, seed=0)(batch.clone())[IMAGE], images)
     crop.random = False
     assert torch.equal(crop(batch.clone())[IMAGE], image[2:10, 2:10].expand(64, 10, 8, 8, 3))
+
+
+def test_as_a_replay_buffer_transform_sampled_sequences_are_cropped():
+    from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+    image = ToyEnv(image_size=12).reset()[IMAGE]
+    buffer = TensorDictReplayBuffer(storage=LazyTensorStorage(100), batch_size=16)
+    buffer.append_transform(RandomCrop([IMAGE], size=8, seed=0))
+    buffer.extend(TensorDict({IMAGE: image.expand(100, 10, 12, 12, 3).clone()}, batch_size=[100, 10]))
+    assert buffer[:][IMAGE].shape == (100, 10, 8, 8, 3)  # reads go through the transform
+    assert buffer._storage[:][IMAGE].shape == (100, 10, 12, 12, 3)  # storage keeps full images
+    batch = buffer.sample()
+    assert batch[IMAGE].shape == (16, 10, 8, 8, 3)
+    assert_exact_crops(batch[IMAGE], 8)
 
 
 def test_crop_larger_than_the_image_is_rejected_with_the_key():

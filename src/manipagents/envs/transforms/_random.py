@@ -1,7 +1,8 @@
 """Randomness kept in the TensorDict: SplitMix64 streams and the shared transform base.
 
-Every randomised transform of this package stores one 64-bit stream state per
-sub-environment under ``(*state_key, "rng")`` (shape ``[*batch, 1]``, ``int64``).
+Every transform of this package that draws random numbers at each step stores one
+64-bit stream state per sub-environment under ``(*state_key, "rng")`` (shape
+``[*batch, 1]``, ``int64``).
 Drawing ``n`` numbers from a state ``s`` evaluates the SplitMix64 output function
 (Steele, Lea & Flood, 2014) at ``s + k·γ`` for ``k = 1..n`` and returns the new
 state ``s + n·γ`` (arithmetic modulo 2⁶⁴), so a step's random numbers are a pure
@@ -9,7 +10,9 @@ function of the TensorDict: nothing is hidden in the Python object, every
 sub-environment has its own stream, and a batched env (``SerialEnv``,
 ``ParallelEnv``) behaves exactly like its sub-environments run one by one.
 
-A fresh stream state is drawn for each sub-environment at every reset, from the
+A fresh stream state (and any other reset-time randomness, such as
+:class:`~manipagents.envs.transforms.FrameDelay`'s phases) is drawn for each
+sub-environment at every reset, from the
 transform's own ``torch.Generator`` once :meth:`RandomTransform.set_seed` (or the
 ``seed`` argument) was used, else from torch's global generator. ``ParallelEnv``
 seeds each worker's global generator in ``env.set_seed(seed)``, so transforms that
@@ -85,6 +88,7 @@ class RandomTransform(Transform):
             env need different namespaces.
         seed: seeds the transform's own generator (see :meth:`set_seed`); ``None``
             draws reset seeds from torch's global generator.
+        stream: whether the transform keeps a per-step stream under ``(*state_key, "rng")``.
     """
 
     def __init__(
@@ -94,8 +98,10 @@ class RandomTransform(Transform):
         *,
         state_key: NestedKey,
         seed: int | None = None,
+        stream: bool = True,
     ) -> None:
         super().__init__(in_keys=in_keys, out_keys=out_keys)
+        self.stream = stream
         state_key = unravel_key(state_key)
         self.state_key = (state_key,) if isinstance(state_key, str) else state_key
         self.rng_key = (*self.state_key, "rng")
@@ -144,7 +150,7 @@ class RandomTransform(Transform):
 
     def _state_specs(self, observation_spec: Composite) -> dict[NestedKey, Unbounded]:
         """Specs of the state entries, keyed by their full key (subclasses extend it)."""
-        return {self.rng_key: int_spec(observation_spec, 1)}
+        return {self.rng_key: int_spec(observation_spec, 1)} if self.stream else {}
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for key, spec in self._state_specs(observation_spec).items():

@@ -7,13 +7,18 @@ the properties of the object (colour, mass, size, friction). The paper gives no
 numbers; the defaults of :class:`DomainRandomizationConfig` are moderate ranges
 of our own.
 
-Design: the MuJoCo model lives in the (possibly remote, ``ParallelEnv``) simulator
-process, so the randomisation is a gymnasium wrapper, :class:`DomainRandomization`,
-applied where the gymnasium env is built (inside each sub-env's constructor):
-it runs in the worker, is seeded by ``reset(seed=...)`` (which TorchRL's
-``GymEnv.set_seed`` calls), and changes the model *before* the wrapped env's reset,
-so the first observation of an episode is already randomised.
-:class:`DomainRandomizer` does the work on a bare ``mujoco.MjModel``.
+Design: the MuJoCo model lives in the simulator process (a ``ParallelEnv`` worker),
+not in the TensorDict, so the randomisation runs next to the model, changing it
+*before* each reset so that the first observation of an episode is already
+randomised:
+
+* :class:`DomainRandomizer` does the work on a ``mujoco.MjModel`` with its own
+  seeded generator; an env calls :meth:`~DomainRandomizer.randomize` before
+  resetting and :meth:`~DomainRandomizer.seed` from its seeding method;
+* :class:`DomainRandomization` is the gymnasium wrapper doing exactly that for any
+  env exposing ``unwrapped.model``/``unwrapped.data`` (seeded by ``reset(seed=...)``,
+  which TorchRL's ``GymEnv.set_seed`` calls). Build it inside each sub-env's
+  constructor so that it runs in the worker that owns the model.
 """
 
 from __future__ import annotations
@@ -117,22 +122,26 @@ class DomainRandomizer:
         model: the task's ``mujoco.MjModel`` (modified in place).
         data: its ``mujoco.MjData``, used to recompute the model's derived constants.
         config: ranges and name patterns.
+        seed: seed of the randomiser's generator (see :meth:`seed`).
 
     Examples:
-        >>> import mujoco, numpy as np
+        >>> import mujoco
         >>> model = mujoco.MjModel.from_xml_string(
         ...     '<mujoco><worldbody><geom name="table_top" type="box" size="1 1 .1"/>'
         ...     '<body name="cube"><freejoint/><geom type="box" size=".02 .02 .02"/></body>'
         ...     '</worldbody></mujoco>')
         >>> config = DomainRandomizationConfig.disabled(table_rgb=0.1, object_size=(0.9, 1.1))
-        >>> randomizer = DomainRandomizer(model, mujoco.MjData(model), config)
-        >>> sample = randomizer.randomize(np.random.default_rng(0))
+        >>> randomizer = DomainRandomizer(model, mujoco.MjData(model), config, seed=0)
+        >>> sample = randomizer.randomize()  # before each reset of the env
         >>> sorted(sample), bool(0.9 <= sample["object_size"][0] <= 1.1)
         (['object_size', 'table_rgb'], True)
     """
 
-    def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, config: DomainRandomizationConfig) -> None:
+    def __init__(
+        self, model: mujoco.MjModel, data: mujoco.MjData, config: DomainRandomizationConfig, seed: int | None = None
+    ) -> None:
         self.model, self.data, self.config = model, data, config
+        self.seed(seed)
         self._find_parts()
         self._nominal = {
             name: getattr(model, name).copy()
@@ -147,6 +156,10 @@ class DomainRandomizer:
         uses_material = (model.geom_matid >= 0) & np.all(rgba == _DEFAULT_RGBA, axis=1)
         rgba[uses_material] = model.mat_rgba[model.geom_matid[uses_material]]
         self._nominal_colour = rgba
+
+    def seed(self, seed: int | None) -> None:
+        """Restart the generator; ``None`` seeds it from fresh OS entropy."""
+        self._rng = np.random.default_rng(None if seed is None else [seed, _SEED_SALT])
 
     def _find_parts(self) -> None:
         model, config = self.model, self.config
@@ -196,10 +209,10 @@ class DomainRandomizer:
             getattr(self.model, name)[:] = value
         mujoco.mj_setConst(self.model, self.data)
 
-    def randomize(self, rng: np.random.Generator) -> dict[str, np.ndarray]:
+    def randomize(self) -> dict[str, np.ndarray]:
         """Restore the nominal model, apply one sample and return the sampled factors."""
         self.restore()
-        model, config, nominal = self.model, self.config, self._nominal
+        model, config, nominal, rng = self.model, self.config, self._nominal, self._rng
         sample: dict[str, np.ndarray] = {}
 
         def jitter(width: float, shape) -> np.ndarray:
@@ -270,19 +283,18 @@ class DomainRandomization(gym.Wrapper):
     """Gymnasium wrapper that re-samples a :class:`DomainRandomizer` before every reset.
 
     The wrapped env must expose ``unwrapped.model`` (``mujoco.MjModel``) and
-    ``unwrapped.data`` (``mujoco.MjData``). ``reset(seed=s)`` seeds the
+    ``unwrapped.data`` (``mujoco.MjData``), as our tasks
+    (:class:`~manipagents.envs.base.ManipulationEnv`) do. ``reset(seed=s)`` seeds the
     randomisation stream (derived from ``s``, independent of the env's own
     ``np_random``); later resets continue it. The sampled factors are returned in
     ``info["domain_randomization"]``.
 
-    Wrap the gymnasium env inside the function that builds each sub-env, e.g.
-    ``GymWrapper(DomainRandomization(gymnasium.make("manipagents/Lift-v0"), config))``,
-    so that in a ``ParallelEnv`` it runs in the worker that owns the model and
-    ``env.set_seed`` seeds it.
-
     Examples:
-        >>> # env = DomainRandomization(gymnasium.make("manipagents/Lift-v0"))
-        >>> # obs, info = env.reset(seed=0); info["domain_randomization"]["object_mass"]
+        >>> from manipagents.envs import Lift
+        >>> env = DomainRandomization(Lift(), DomainRandomizationConfig())
+        >>> obs, info = env.reset(seed=0)
+        >>> bool(0.8 <= info["domain_randomization"]["object_mass"][0] <= 1.2)
+        True
     """
 
     def __init__(self, env: gym.Env, config: DomainRandomizationConfig | None = None) -> None:
@@ -295,11 +307,10 @@ class DomainRandomization(gym.Wrapper):
                 f"`data` (mujoco.MjData); {type(base).__name__} does not."
             )
         self.randomizer = DomainRandomizer(model, data, config or DomainRandomizationConfig())
-        self._rng = np.random.default_rng()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         if seed is not None:
-            self._rng = np.random.default_rng([seed, _SEED_SALT])
-        sample = self.randomizer.randomize(self._rng)
+            self.randomizer.seed(seed)
+        sample = self.randomizer.randomize()
         observation, info = self.env.reset(seed=seed, options=options)
         return observation, {**info, "domain_randomization": sample}

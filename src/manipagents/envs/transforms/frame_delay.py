@@ -62,7 +62,7 @@ class FrameDelay(RandomTransform):
             if not isinstance(period, int) or period < 1:
                 raise ValueError(f"FrameDelay: period of {key!r} must be an int >= 1, got {period!r}.")
         keys = list(periods)
-        super().__init__(in_keys=keys, out_keys=keys, state_key=state_key, seed=seed)
+        super().__init__(in_keys=keys, out_keys=keys, state_key=state_key, seed=seed, stream=False)
         self.periods = periods
         self.random_phase = random_phase
         self.countdown_key = (*self.state_key, "countdown")
@@ -109,7 +109,7 @@ class FrameDelay(RandomTransform):
         )
 
     def _state_specs(self, observation_spec: Composite) -> dict:
-        specs = {self.countdown_key: int_spec(observation_spec, len(self.periods))}
+        specs = {**super()._state_specs(observation_spec), self.countdown_key: int_spec(observation_spec, len(self.periods))}
         for key in self.in_keys:
             if key not in observation_spec.keys(True, True):
                 raise KeyError(

@@ -25,8 +25,8 @@ class ObservationNoise(RandomTransform):
     observations included). Gaussian samples use the Box-Muller transform of the
     TensorDict stream (see :mod:`manipagents.envs.transforms._random`). Used as a
     replay-buffer transform (``forward``), the noise is drawn from the transform's
-    generator instead. The transform stays active in eval mode: leave it out of
-    evaluation envs that should see clean observations.
+    generator instead. It has no evaluation switch: leave it out of evaluation envs
+    that should see clean observations.
 
     Args:
         gaussian_keys: floating-point observation keys that get Gaussian noise.
@@ -116,7 +116,12 @@ class ObservationNoise(RandomTransform):
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Add noise to a batch outside an env (e.g. replay-buffer samples)."""
+        """Add noise to a batch outside an env (e.g. replay-buffer samples).
+
+        Returns a shallow copy: the input (possibly a view of a replay buffer's storage)
+        keeps its clean values.
+        """
+        tensordict = tensordict.clone(recurse=False)
         for key, value in self._values(tensordict).items():
             draws = self._draws_per_element(key)
             u = self._draw_uniform((draws, *value.shape), value.device)

@@ -152,7 +152,12 @@ class RandomCrop(RandomTransform):
         return next_tensordict
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """Crop a batch outside an env (e.g. replay-buffer samples): offsets per leading index."""
+        """Crop a batch outside an env (e.g. replay-buffer samples): offsets per leading index.
+
+        Returns a shallow copy: the input (possibly a view of a replay buffer's storage)
+        keeps its full images.
+        """
+        tensordict = tensordict.clone(recurse=False)
         if not self.random:
             return self._crop_all(tensordict, None)
         shape = (*tensordict.batch_size, 2)
