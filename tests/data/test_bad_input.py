@@ -12,8 +12,15 @@ import pyarrow.compute as pc
 import pytest
 
 from manipagents.data import DatasetError, load_lerobot
-from tests.data.fixtures import CAMERA, edit_json, feature_specs, rewrite_parquet, synthetic_episode
-from tests.data.fixtures import write_our_dataset, write_v2_dataset
+from tests.data.fixtures import (
+    CAMERA,
+    edit_json,
+    feature_specs,
+    rewrite_parquet,
+    synthetic_episode,
+    write_our_dataset,
+    write_v2_dataset,
+)
 
 LENGTHS = (6, 9, 7)
 V3_DATA = "data/chunk-000/file-000.parquet"
@@ -62,7 +69,8 @@ def test_invalid_info_json(v3):
 
 def test_unsupported_codebase_version(v3):
     edit_json(v3 / "meta/info.json", lambda info: info.update(codebase_version="v1.6"))
-    with pytest.raises(DatasetError, match=r"codebase_version 'v1.6' is not supported; this reader supports v3.0, v2.1, v2.0"):
+    with pytest.raises(DatasetError, match=r"codebase_version 'v1.6' is not supported; this reader supports "
+                                           r"v3.0, v2.1, v2.0"):
         open_(v3)
 
 
@@ -79,7 +87,8 @@ def test_declared_feature_missing_from_the_data(v3):
 def test_declared_dtype_differs_from_the_data(v3):
     edit_json(v3 / "meta/info.json", lambda info: info["features"]["action"].update(dtype="float64"))
     with pytest.raises(DatasetError, match=r"feature 'action' is declared as float64 of shape \(2,\) in "
-                                           r"meta/info.json but its column has type fixed_size_list<element: float>\[2\]"):
+                                           r"meta/info.json but its column has type "
+                                           r"fixed_size_list<element: float>\[2\]"):
         open_(v3)
 
 
@@ -108,14 +117,16 @@ def test_missing_video_files(tmp_path):
     with pytest.raises(DatasetError, match=rf"file-000.mp4: video file of '{CAMERA}' for episode\(s\) \[0, 1, 2\]"):
         open_(tmp_path / "v3")
     (tmp_path / "v2/videos/chunk-000" / CAMERA / "episode_000002.mp4").unlink()
-    with pytest.raises(DatasetError, match=rf"episode_000002.mp4: video file of '{CAMERA}' for episode 2 is missing"):
+    with pytest.raises(DatasetError, match=rf"episode_000002.mp4: video file of '{CAMERA}' for episode 2 "
+                                           r"is missing"):
         open_(tmp_path / "v2")
 
 
 def test_total_frames_disagrees_with_the_episodes(v3, v2):
     for root in (v3, v2):
         edit_json(root / "meta/info.json", lambda info: info.update(total_frames=23))
-        with pytest.raises(DatasetError, match=r"episode lengths add up to 22 frames but meta/info.json says total_frames=23"):
+        with pytest.raises(DatasetError, match=r"episode lengths add up to 22 frames but meta/info.json says "
+                                               r"total_frames=23"):
             open_(root)
 
 
@@ -145,7 +156,8 @@ def test_per_episode_lengths_disagree_with_the_rows_of_a_shared_file(v3):
 
 def test_episode_metadata_length_disagrees_with_its_index_range(v3):
     rewrite_parquet(v3 / V3_EPISODES, replace_column("length", lambda c: pa.array([6, 8, 7], pa.int64())))
-    with pytest.raises(DatasetError, match=r"episode 1 has length 8 but its rows dataset_from_index..dataset_to_index span 9"):
+    with pytest.raises(DatasetError, match=r"episode 1 has length 8 but its rows "
+                                           r"dataset_from_index..dataset_to_index span 9"):
         open_(v3)
 
 
@@ -154,7 +166,8 @@ def test_non_contiguous_frame_index(v2):
     frame[4:] += 1
     rewrite_parquet(v2 / "data/chunk-000/episode_000001.parquet",
                     replace_column("frame_index", lambda c: pa.array(frame)))
-    with pytest.raises(DatasetError, match=r"frame_index of episode 1 is not contiguous: expected 4 at its row 4, found 5"):
+    with pytest.raises(DatasetError, match=r"frame_index of episode 1 is not contiguous: "
+                                           r"expected 4 at its row 4, found 5"):
         open_(v2)
 
 
@@ -172,7 +185,8 @@ def test_video_size_differs_from_info_json(tmp_path):
     root = tmp_path / "ds"
     write_v2_dataset(root, lengths=LENGTHS, video=True)
     edit_json(root / "meta/info.json", lambda info: info["features"][CAMERA].update(shape=[16, 16, 3]))
-    with pytest.raises(DatasetError, match=r"video frames have shape \(32, 32, 3\) \(H, W, C\); meta/info.json declares \(16, 16, 3\)"):
+    with pytest.raises(DatasetError, match=r"video frames have shape \(32, 32, 3\) \(H, W, C\); "
+                                           r"meta/info.json declares \(16, 16, 3\)"):
         open_(root)
 
 
@@ -243,3 +257,9 @@ def test_bad_options(v3):
 def test_importing_the_data_package_does_not_import_lerobot():
     code = "import manipagents.data, sys; assert 'lerobot' not in sys.modules, 'lerobot imported'"
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_corrupt_parquet_file(v3):
+    (v3 / V3_DATA).write_bytes(b"PAR1 not really parquet")
+    with pytest.raises(DatasetError, match=r"file-000.parquet: not a readable parquet file"):
+        open_(v3)

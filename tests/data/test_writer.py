@@ -44,7 +44,7 @@ def test_lerobot_returns_the_low_dim_values_written(written):
     _, episodes, items = written["image"]
     assert len(items) == sum(LENGTHS)
     rows = [(e, t) for e, n in enumerate(LENGTHS) for t in range(n)]
-    for i, (item, (e, t)) in enumerate(zip(items, rows)):
+    for i, (item, (e, t)) in enumerate(zip(items, rows, strict=True)):
         ep = episodes[e]
         assert torch.equal(item["observation.state"], torch.from_numpy(ep["observation.state"][t]))
         assert torch.equal(item["action"], torch.from_numpy(ep["action"][t]))

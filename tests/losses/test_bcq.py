@@ -30,7 +30,7 @@ def small_vae(action_dim=1):
     return VAE(action_dim, SHAPES, latent_dim=2, encoder_dims=(16,), decoder_dims=(16,), output_squash="tanh")
 
 
-def batch(state, action, reward, next_state, terminated, **extra):
+def batch(state, action, reward, next_state, terminated, discount=None):
     def column(values, dtype=torch.float32):
         return torch.tensor(values, dtype=dtype).reshape(len(values), -1)
 
@@ -41,7 +41,8 @@ def batch(state, action, reward, next_state, terminated, **extra):
         ("next", "reward"): column(reward),
         ("next", "terminated"): column(terminated, torch.bool),
     }
-    data.update({key: column(value) for key, value in extra.items()})
+    if discount is not None:
+        data["next", "discount"] = column(discount)
     return TensorDict(data, batch_size=[len(state)])
 
 
@@ -90,8 +91,7 @@ def test_target_mixes_min_and_max_over_critics(monkeypatch):
 
 def test_terminal_nstep_and_infinite_horizon_targets(monkeypatch):
     candidates = [[0.5, -0.2], [-0.9, 0.3]]
-    data = batch([0.0, 1.0], [0.2, -0.4], [1.0, 0.5], [0.3, -1.0], [True, False], **{"next_discount": [0.5, 0.25]})
-    data.rename_key_("next_discount", ("next", "discount"))
+    data = batch([0.0, 1.0], [0.2, -0.4], [1.0, 0.5], [0.3, -1.0], [True, False], discount=[0.5, 0.25])
     loss = make_loss(num_action_samples=2)
     fix_samples(monkeypatch, loss.action_sampler, candidates)
     expected = expected_target([0.3, -1.0], candidates, [1.0, 0.5], [0, 1], [0.5, 0.25])
@@ -154,7 +154,9 @@ def grad_owners(loss, term):
     }
     loss.zero_grad(set_to_none=True)
     term.backward(retain_graph=True)
-    return {name for name, params in groups.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)}
+    return {
+        name for name, params in groups.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)
+    }
 
 
 def test_each_term_reaches_only_its_network():
@@ -177,7 +179,9 @@ def test_vae_sampler_loss_weights_the_kl(monkeypatch):
     out = loss(data)
     torch.manual_seed(1)
     terms = vae.loss_terms(data["action"], data)
-    torch.testing.assert_close(out["loss_action_sampler"], terms["reconstruction_loss"].mean() + 0.5 * terms["kl_loss"].mean())
+    torch.testing.assert_close(
+        out["loss_action_sampler"], terms["reconstruction_loss"].mean() + 0.5 * terms["kl_loss"].mean()
+    )
 
 
 def test_gmm_sampler_loss_is_negative_log_likelihood():
@@ -206,8 +210,13 @@ def two_step_chain(n):
     terminated = ~(start & good)
     next_state = torch.where(start & good, 1.0, 0.0)
     return TensorDict(
-        {OBS: state, "action": action, ("next", *OBS): next_state, ("next", "reward"): reward,
-         ("next", "terminated"): terminated},
+        {
+            OBS: state,
+            "action": action,
+            ("next", *OBS): next_state,
+            ("next", "reward"): reward,
+            ("next", "terminated"): terminated,
+        },
         batch_size=[n],
     )
 
@@ -228,7 +237,7 @@ def test_learns_the_better_dataset_action_of_a_two_step_chain(with_actor):
         optimizers.append(torch.optim.Adam(loss.actor_network_params.values(True, True), lr=1e-3))
     for _ in range(400):
         out = loss(two_step_chain(128))
-        total = sum(out[k] for k in out.keys() if k.startswith("loss_"))
+        total = sum(value for key, value in out.items() if key.startswith("loss_"))
         for optim in optimizers:
             optim.zero_grad()
         total.backward()

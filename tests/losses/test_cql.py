@@ -29,14 +29,14 @@ pytestmark = pytest.mark.filterwarnings("ignore:No target network updater")
 class PointMass(torch.distributions.Distribution):
     """Samples ``loc``; ``log_prob(x) = log_density - ||x - loc||^2`` (so ``log_density`` at its samples)."""
 
-    arg_constraints = {}
+    arg_constraints: dict = {}  # noqa: RUF012
     has_rsample = True
 
     def __init__(self, loc, log_density):
         self.loc, self.log_density = loc, log_density.squeeze(-1)
         super().__init__(batch_shape=loc.shape[:-1], event_shape=loc.shape[-1:], validate_args=False)
 
-    def rsample(self, sample_shape=torch.Size()):
+    def rsample(self, sample_shape=()):
         return self.loc.expand(*sample_shape, *self.loc.shape)
 
     def log_prob(self, value):
@@ -105,7 +105,7 @@ def make_batch(n=4, seed=0, key=OBS):
 def make_loss(critics=STATE_ONLY, key=OBS, **kwargs):
     actor, head = point_mass_actor(key)
     ensemble = QEnsemble([linear_critic(w, b, key) for w, b in critics])
-    options = dict(gamma=GAMMA, num_random=3)
+    options = {"gamma": GAMMA, "num_random": 3}
     options.update(kwargs)
     return CQLLoss(actor, ensemble, **options), head, ensemble
 
@@ -122,7 +122,7 @@ def test_conservative_term_logsumexp_over_3m_actions_at_s():
     loss, head, _ = make_loss(num_random=m)
     data = make_batch()
     out = loss(data)
-    s, s_next = data[OBS], data["next", *OBS]
+    s, s_next = data[OBS], data[("next", *OBS)]
     lp, lp_next = head.density_of(s), head.density_of(s_next)
     expected = []
     for weight, bias in STATE_ONLY:
@@ -147,9 +147,11 @@ def test_proposals_uniform_box_and_policy_samples_with_detached_log_densities():
     assert abs(uniform.mean()) < 0.03 and abs(uniform.var() - 1.0 / 3.0) < 0.02
     torch.testing.assert_close(log_densities[:, :m], torch.full((4, m), A * math.log(0.5)))
     torch.testing.assert_close(proposals[:, m : 2 * m], head.loc_of(data[OBS]).unsqueeze(1).expand(4, m, A))
-    torch.testing.assert_close(proposals[:, 2 * m :], head.loc_of(data["next", *OBS]).unsqueeze(1).expand(4, m, A))
+    torch.testing.assert_close(proposals[:, 2 * m :], head.loc_of(data[("next", *OBS)]).unsqueeze(1).expand(4, m, A))
     torch.testing.assert_close(log_densities[:, m : 2 * m], head.density_of(data[OBS]).unsqueeze(1).expand(4, m))
-    torch.testing.assert_close(log_densities[:, 2 * m :], head.density_of(data["next", *OBS]).unsqueeze(1).expand(4, m))
+    torch.testing.assert_close(
+        log_densities[:, 2 * m :], head.density_of(data[("next", *OBS)]).unsqueeze(1).expand(4, m)
+    )
 
 
 def fixed_proposals(monkeypatch, loss, n=4, m=3, seed=1):
@@ -162,7 +164,7 @@ def fixed_proposals(monkeypatch, loss, n=4, m=3, seed=1):
 
 def paper_equation(data, proposals, log_densities, head, threshold, alpha_prime, alpha=1.0, deterministic=True):
     """Independent loop implementation of the critic objective (robomimic App. C.3 / ``CQL._train_critic_on_batch``)."""
-    s, a, s_next = data[OBS], data["action"], data["next", *OBS]
+    s, a, s_next = data[OBS], data["action"], data[("next", *OBS)]
     r, done = data["next", "reward"].squeeze(-1), data["next", "terminated"].float().squeeze(-1)
     next_action = head.loc_of(s_next)
     next_q = torch.stack([q_value(w, b, s_next, next_action) for w, b in WITH_ACTION]).min(0).values
@@ -173,7 +175,9 @@ def paper_equation(data, proposals, log_densities, head, threshold, alpha_prime,
     for weight, bias in WITH_ACTION:
         lse = []
         for i in range(len(s)):
-            values = [q_value(weight, bias, s[i], proposals[i, k]) - log_densities[i, k] for k in range(proposals.shape[1])]
+            values = [
+                q_value(weight, bias, s[i], proposals[i, k]) - log_densities[i, k] for k in range(proposals.shape[1])
+            ]
             lse.append(torch.log(torch.stack(values).exp().sum()))
         q_data = q_value(weight, bias, s, a)
         term = torch.stack(lse).mean() - q_data.mean()
@@ -202,7 +206,7 @@ def test_fixed_weight_variant_without_lagrange(monkeypatch):
     proposals, log_densities = fixed_proposals(monkeypatch, loss)
     data = make_batch()
     out = loss(data)
-    assert "loss_alpha_prime" not in out.keys()
+    assert "loss_alpha_prime" not in out
     torch.testing.assert_close(out["loss_qvalue"], paper_equation(data, proposals, log_densities, head, 0.0, 4.0)[0])
 
 
@@ -235,7 +239,7 @@ def test_alpha_prime_is_clamped():
 def test_alpha_prime_scales_the_critic_gradient_of_the_conservative_term(monkeypatch):
     grads = {}
     for alpha_prime in (1.0, 3.0):
-        loss, head, ensemble = make_loss(WITH_ACTION)
+        loss, _, ensemble = make_loss(WITH_ACTION)
         with torch.no_grad():
             loss.log_alpha_prime.fill_(math.log(alpha_prime))
         proposals, log_densities = fixed_proposals(monkeypatch, loss)
@@ -258,7 +262,9 @@ def grad_owners(loss, term):
     }
     loss.zero_grad(set_to_none=True)
     term.backward(retain_graph=True)
-    return {name for name, params in groups.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)}
+    return {
+        name for name, params in groups.items() if any(p.grad is not None and p.grad.abs().sum() > 0 for p in params)
+    }
 
 
 def test_each_term_reaches_only_its_parameters():
@@ -303,7 +309,7 @@ def test_bc_start_steps_replace_q_by_dataset_log_likelihood():
 
 
 def test_target_uses_target_critics_and_soft_update():
-    loss, head, ensemble = make_loss(WITH_ACTION)
+    loss, _, ensemble = make_loss(WITH_ACTION)
     updater = SoftUpdate(loss, tau=0.25)
     data = make_batch()
     before = loss(data)["q_target"]
@@ -333,8 +339,13 @@ def test_differs_from_torchrl_cql_where_torchrl_is_wrong():
             linear.bias.fill_(bias)
         torchrl_critics.append(TensorDictModule(linear, in_keys=[key], out_keys=["state_action_value"]))
     reference = TorchRLCQLLoss(
-        loss.actor_network, torchrl_critics, with_lagrange=True, lagrange_thresh=5.0, num_random=m,
-        target_entropy=-float(A), loss_function="l2",
+        loss.actor_network,
+        torchrl_critics,
+        with_lagrange=True,
+        lagrange_thresh=5.0,
+        num_random=m,
+        target_entropy=-float(A),
+        loss_function="l2",
     )
     alpha_prime = 3.0
     with torch.no_grad():
@@ -429,8 +440,13 @@ def test_critic_ranks_dataset_actions_above_random_ones():
         s = torch.rand(n, 2) * 2 - 1
         a = (0.6 * torch.tanh(s @ mixing) + 0.05 * torch.randn(n, action_dim)).clamp(-1, 1)
         return TensorDict(
-            {OBS: s, "action": a, ("next", *OBS): s, ("next", "reward"): torch.ones(n, 1),
-             ("next", "terminated"): torch.ones(n, 1, dtype=torch.bool)},
+            {
+                OBS: s,
+                "action": a,
+                ("next", *OBS): s,
+                ("next", "reward"): torch.ones(n, 1),
+                ("next", "terminated"): torch.ones(n, 1, dtype=torch.bool),
+            },
             batch_size=[n],
         )
 

@@ -37,7 +37,7 @@ def obs_td(states):
 class FixedSampler(torch.nn.Module):
     """Proposes the same candidates ``[*B, n, A]`` for every call."""
 
-    in_keys = [OBS]
+    in_keys = (OBS,)
 
     def __init__(self, candidates):
         super().__init__()
@@ -96,7 +96,9 @@ def test_perturbation_actor_known_value_and_clamp():
         actor.mlp[0].weight.zero_()
         actor.mlp[0].bias.copy_(torch.tensor([1.0, -2.0]))
     a = torch.tensor([[0.2, 0.3], [0.99, -0.99]])
-    expected = torch.stack([a[:, 0] + 0.05 * torch.tanh(torch.tensor(1.0)), a[:, 1] + 0.05 * torch.tanh(torch.tensor(-2.0))], -1)
+    expected = torch.stack(
+        [a[:, 0] + 0.05 * torch.tanh(torch.tensor(1.0)), a[:, 1] + 0.05 * torch.tanh(torch.tensor(-2.0))], -1
+    )
     expected = expected.clamp(-1, 1)
     out = actor(obs_td(torch.randn(2, 3)), a)
     torch.testing.assert_close(out, expected)
@@ -146,7 +148,9 @@ def test_bellman_target_known_values():
     reward = torch.tensor([[1.0], [2.0], [0.5]])
     terminated = torch.tensor([[False], [True], [False]])
     next_value = torch.tensor([[10.0], [10.0], [-4.0]])
-    torch.testing.assert_close(bellman_target(reward, terminated, next_value, 0.9), torch.tensor([[10.0], [2.0], [-3.1]]))
+    torch.testing.assert_close(
+        bellman_target(reward, terminated, next_value, 0.9), torch.tensor([[10.0], [2.0], [-3.1]])
+    )
     discount = torch.tensor([[0.5], [0.5], [0.25]])
     torch.testing.assert_close(
         bellman_target(reward, terminated, next_value, discount, infinite_horizon=True),

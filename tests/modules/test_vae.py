@@ -19,7 +19,7 @@ def condition(states):
 
 
 def small_vae(**kwargs):
-    options = dict(latent_dim=3, encoder_dims=(16,), decoder_dims=(16,), prior_dims=(16,))
+    options = {"latent_dim": 3, "encoder_dims": (16,), "decoder_dims": (16,), "prior_dims": (16,)}
     options.update(kwargs)
     return VAE(4, SHAPES, **options)
 
@@ -94,7 +94,9 @@ def test_output_squash():
         with torch.no_grad():
             vae.decoder_mlp[0].weight.zero_()
             vae.decoder_mlp[0].bias.fill_(5.0)
-        torch.testing.assert_close(vae.decode(torch.zeros(3, 2), condition(torch.zeros(3, 2))), torch.full((3, 1), expected))
+        torch.testing.assert_close(
+            vae.decode(torch.zeros(3, 2), condition(torch.zeros(3, 2))), torch.full((3, 1), expected)
+        )
 
 
 def test_gmm_prior_samples_follow_mode_weights():
@@ -139,7 +141,9 @@ def test_gradients_reach_the_right_networks():
     def reached(loss):
         vae.zero_grad()
         loss.backward(retain_graph=True)
-        return {name.split(".")[0] for name, p in vae.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0}
+        return {
+            name.split(".")[0] for name, p in vae.named_parameters() if p.grad is not None and p.grad.abs().sum() > 0
+        }
 
     assert {"encoder_mlp", "decoder_mlp"} <= reached(terms["reconstruction_loss"].mean())
     assert "prior_mlp" not in reached(terms["reconstruction_loss"].mean())
@@ -150,8 +154,17 @@ def test_gradients_reach_the_right_networks():
 @pytest.mark.parametrize("prior", ["normal", "gmm"])
 def test_learns_a_bimodal_conditional_distribution(prior):
     """x = +-c (two modes, equally likely): samples must land near both modes and nowhere else."""
-    vae = VAE(1, {OBS: (1,)}, latent_dim=2, encoder_dims=(64, 64), decoder_dims=(64, 64), prior=prior,
-              prior_dims=(64,), num_modes=4, output_squash="tanh")
+    vae = VAE(
+        1,
+        {OBS: (1,)},
+        latent_dim=2,
+        encoder_dims=(64, 64),
+        decoder_dims=(64, 64),
+        prior=prior,
+        prior_dims=(64,),
+        num_modes=4,
+        output_squash="tanh",
+    )
     optim = torch.optim.Adam(vae.parameters(), lr=3e-3)
     for _ in range(600):
         c = torch.rand(256, 1) * 0.6 + 0.2

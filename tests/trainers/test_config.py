@@ -153,3 +153,23 @@ def test_rollout_horizons_of_table_5():
     assert rollout_horizon("Can", "mh") == 500
     assert rollout_horizon("Transport", "mh") == 1100
     assert rollout_horizon("ToolHang", "ph") == 700
+
+
+def test_offline_rl_presets_follow_tables_10_11_14_15():
+    ph, mh, mg = (get_preset(f"bcq/low_dim/{d}").algo for d in ("ph", "mh", "mg"))
+    assert (ph.critic_lr, ph.action_sampler_lr, ph.critic_dims, ph.vae_kl_weight, ph.vae_prior, ph.tau) == (
+        1e-4, 1e-4, (300, 400), 0.05, "normal", 5e-4
+    )
+    assert (mh.critic_dims, mh.actor_dims, mh.vae_dims, mh.vae_kl_weight, mh.vae_prior) == (
+        (1024, 1024), (1024, 1024), (1024, 1024), 0.5, "gmm"
+    )
+    assert (mg.critic_lr, mg.action_sampler_lr, mg.perturbation, mg.vae_kl_weight, mg.tau) == (1e-3, 1e-3, True, 0.5, 5e-3)
+    assert (ph.num_action_samples, ph.num_eval_action_samples, ph.vae_latent_dim) == (10, 100, 14)
+    image_ph, image_mh, image_mg = (get_preset(f"bcq/image/{d}").algo for d in ("ph", "mh", "mg"))
+    assert (image_ph.critic_lr, image_ph.vae_dims, image_ph.perturbation) == (1e-3, (1024, 1024), False)
+    assert (image_mh.critic_lr, image_mh.vae_kl_weight, image_mh.vae_prior) == (1e-4, 0.05, "gmm")
+    assert (image_mg.perturbation, image_mg.vae_kl_weight, image_mg.tau) == (False, 0.5, 5e-3)
+    cql, cql_image = get_preset("cql/low_dim/mh"), get_preset("cql/image/ph")
+    assert (cql.algo.critic_lr, cql.algo.actor_lr, cql.train.batch_size, cql.algo.lagrange_threshold) == (1e-3, 3e-4, 1024, 5.0)
+    assert cql.algo.deterministic_backup and cql.algo.bc_start_steps == 0 and cql.algo.actor_dims == (300, 400)
+    assert (cql_image.algo.critic_lr, cql_image.algo.actor_lr, cql_image.train.batch_size) == (1e-4, 1e-4, 8)

@@ -180,8 +180,7 @@ class _Converter:
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        from .images import decode_image_column
-        from .parquet import check_schema, column_to_numpy
+        from .parquet import check_schema
 
         columns = [n for n in self.info.column_features if n in self.features]
         has_images = any(self.features[n].dtype == "image" for n in columns)
@@ -201,21 +200,29 @@ class _Converter:
                     f"{path}: holds {pf.metadata.num_rows} rows but the episode metadata gives "
                     f"{expected} frames to its episode(s) {[e.episode_index for e in eps][:10]}"
                 )
-            for batch in pf.iter_batches(batch_size=256 if has_images else _CHUNK, columns=columns):
-                n = batch.num_rows
-                for name in columns:
-                    spec = self.features[name]
-                    dst = self._dest(name)[row:row + n].numpy()
-                    if spec.dtype == "image":
-                        first = row
-                        decode_image_column(
-                            batch.column(name), spec, dst, base=self.info.root,
-                            where=lambda i, first=first, path=path: f"{path}, {self._describe_row(first + i)}",
-                        )
-                    else:
-                        dst[...] = column_to_numpy(batch.column(name), spec, path).reshape(dst.shape)
-                row += n
-                progress(n)
+            try:
+                for batch in pf.iter_batches(batch_size=256 if has_images else _CHUNK, columns=columns):
+                    self._write_batch(batch, row, path, columns)
+                    row += batch.num_rows
+                    progress(batch.num_rows)
+            except pa.ArrowException as err:
+                raise DatasetError(f"{path}: cannot read the parquet data: {err}") from None
+
+    def _write_batch(self, batch, row: int, path: Path, columns: list[str]) -> None:
+        from .images import decode_image_column
+        from .parquet import column_to_numpy
+
+        n = batch.num_rows
+        for name in columns:
+            spec = self.features[name]
+            dst = self._dest(name)[row:row + n].numpy()
+            if spec.dtype == "image":
+                decode_image_column(
+                    batch.column(name), spec, dst, base=self.info.root,
+                    where=lambda i: f"{path}, {self._describe_row(row + i)}",
+                )
+            else:
+                dst[...] = column_to_numpy(batch.column(name), spec, path).reshape(dst.shape)
 
     def _dest(self, name: str) -> torch.Tensor:
         if name in _SIGNALS:
@@ -279,7 +286,7 @@ class _Converter:
             files.setdefault(ep.videos[key][0], []).append(pos)
         for path, positions in files.items():
             rows = np.concatenate([np.arange(self.starts[p], self.starts[p] + self.lengths[p]) for p in positions])
-            offsets = np.concatenate([np.full(self.lengths[p], self.layout.episodes[p].videos[key][1]) for p in positions])
+            offsets = np.repeat([self.layout.episodes[p].videos[key][1] for p in positions], self.lengths[positions])
             queries = offsets + timestamp[rows].astype(np.float64)
 
             def write(i: int, frame: np.ndarray, rows=rows) -> None:
@@ -385,7 +392,8 @@ def build_dropped(entry: Path, manifest: dict[str, Any], drop: list[int]) -> Pat
         return out
     lengths = np.asarray(manifest["episode_lengths"], dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    keep = [p for p in range(len(lengths)) if p not in set(drop)]
+    dropped = set(drop)
+    keep = [p for p in range(len(lengths)) if p not in dropped]
     if not keep:
         raise DatasetError(f"{manifest['root']}: every episode holds NaN or inf values; nothing to keep")
     rows = torch.from_numpy(np.concatenate([np.arange(starts[p], starts[p] + lengths[p]) for p in keep]))

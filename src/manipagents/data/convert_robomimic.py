@@ -87,7 +87,9 @@ def convert_robomimic(
                     frames[name] = _as_feature(values, spec)
                 writer.add_episode(frames, task=task, info={"demo": demo})
             masks = _masks(f, demos, in_hdf5)
-            splits = {"train": masks.pop("train"), "valid": masks.pop("valid")} if {"train", "valid"} <= set(masks) else None
+            splits = None
+            if {"train", "valid"} <= set(masks):
+                splits = {"train": masks.pop("train"), "valid": masks.pop("valid")}
             meta = {"source": "robomimic", "source_file": in_hdf5.name, "env_args": env_args}
             return writer.finalize(splits=splits, filter_keys=masks, meta=meta)
 

@@ -75,7 +75,7 @@ def episode_stats(values: dict[str, np.ndarray], visual: set[str]) -> dict[str, 
     blocks = [values[name].reshape(n, -1) for name in names]
     stats = _columns_stats(np.concatenate(blocks, axis=1, dtype=np.float64))
     start = 0
-    for name, block in zip(names, blocks):
+    for name, block in zip(names, blocks, strict=True):
         shape = values[name].shape[1:] or (1,)
         stop = start + block.shape[1]
         out[name] = {k: v[start:stop].reshape(shape) for k, v in stats.items()}

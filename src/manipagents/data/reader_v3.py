@@ -78,7 +78,7 @@ def read_layout_v3(info: DatasetInfo) -> DatasetLayout:
         episodes.append(EpisodeEntry(ep, int(length), tuple(rows["tasks"][i] or ()), data_file, videos))
     _check_files(episodes, info)
     file_order = {p: k for k, p in enumerate(sorted({e.data_file for e in episodes}))}
-    start = dict(zip(ids, rows["dataset_from_index"]))
+    start = dict(zip(ids, rows["dataset_from_index"], strict=True))
     episodes.sort(key=lambda e: (file_order[e.data_file], start[e.episode_index]))
     return DatasetLayout(info, episodes, read_tasks_parquet(root / TASKS_PATH), _read_stats(root))
 
@@ -99,7 +99,10 @@ def _read_episode_tables(root: Path, columns: list[str], optional: list[str]) ->
         missing = [c for c in columns if c not in schema.names]
         if missing:
             raise DatasetError(f"{path}: episode metadata lacks column(s) {missing}")
-        tables.append(pq.read_table(path, columns=columns + [c for c in optional if c in schema.names]))
+        try:
+            tables.append(pq.read_table(path, columns=columns + [c for c in optional if c in schema.names]))
+        except (OSError, pa.ArrowException) as err:
+            raise DatasetError(f"{path}: cannot read the episode metadata: {err}") from None
     return pa.concat_tables(tables, promote_options="permissive")
 
 
@@ -125,7 +128,10 @@ def read_tasks_parquet(path: Path) -> dict[int, str]:
     """``task_index -> task`` from ``meta/tasks.parquet`` (task strings in the pandas index)."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing; expected the task table of a v3.0 dataset")
-    table = pq.read_table(path)
+    try:
+        table = pq.read_table(path)
+    except (OSError, pa.ArrowException) as err:
+        raise DatasetError(f"{path}: not a readable parquet file: {err}") from None
     names = table.column_names
     if "task_index" not in names:
         raise DatasetError(f"{path}: no 'task_index' column (columns: {names})")
@@ -139,7 +145,7 @@ def read_tasks_parquet(path: Path) -> dict[int, str]:
     if column is None:
         raise DatasetError(f"{path}: no task string column (columns: {names})")
     indices = table.column("task_index").to_pylist()
-    return {int(i): str(t) for i, t in zip(indices, table.column(column).to_pylist())}
+    return {int(i): str(t) for i, t in zip(indices, table.column(column).to_pylist(), strict=True)}
 
 
 def _read_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:

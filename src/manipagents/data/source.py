@@ -1,8 +1,18 @@
 """Open a local LeRobot dataset (v3.0, v2.1, v2.0) as memory-mapped TensorDict storage.
 
->>> src = load_lerobot("path/to/dataset")          # doctest: +SKIP
->>> td = src.as_tensordict()                        # [num_frames], memory-mapped
->>> td["observation", "state"], td["next", "done"]  # doctest: +SKIP
+>>> import pathlib, tempfile
+>>> import numpy as np
+>>> from manipagents.data import LeRobotWriter
+>>> tmp = pathlib.Path(tempfile.mkdtemp())
+>>> w = LeRobotWriter(tmp / "demo", fps=10, features={
+...     "observation.state": {"dtype": "float32", "shape": (2,)},
+...     "action": {"dtype": "float32", "shape": (1,)}})
+>>> w.add_episode({"observation.state": np.zeros((4, 2), np.float32),
+...                "action": np.ones((4, 1), np.float32)}, task="reach")
+>>> src = load_lerobot(w.finalize(), cache_dir=tmp / "cache")
+>>> td = src.as_tensordict()  # [num_frames], memory-mapped
+>>> td.batch_size, td["next", "done"].squeeze(-1).tolist()
+(torch.Size([4]), [False, False, False, True])
 """
 
 from __future__ import annotations

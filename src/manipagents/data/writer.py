@@ -1,17 +1,20 @@
 """Write episodes as a LeRobot v3.0 dataset that lerobot's ``LeRobotDataset`` loads.
 
+>>> import pathlib, tempfile
 >>> import numpy as np
->>> w = LeRobotWriter(tmp / "demo", fps=20, features={            # doctest: +SKIP
+>>> root = pathlib.Path(tempfile.mkdtemp()) / "demo"
+>>> w = LeRobotWriter(root, fps=20, features={
 ...     "observation.state": {"dtype": "float32", "shape": (3,)},
 ...     "action": {"dtype": "float32", "shape": (2,)}})
->>> w.add_episode({"observation.state": np.zeros((5, 3), np.float32),   # doctest: +SKIP
+>>> w.add_episode({"observation.state": np.zeros((5, 3), np.float32),
 ...                "action": np.zeros((5, 2), np.float32)}, task="reach")
->>> w.finalize()                                                  # doctest: +SKIP
+>>> w.finalize() == root
+True
 
-Each episode is written as it is added (one parquet row group, frames appended to one
-mp4 stream per video feature), so memory holds one episode at a time. The dataset is
-assembled in a hidden folder next to ``root`` and renamed into place by
-:meth:`LeRobotWriter.finalize`.
+Episodes are written as they are added (parquet row groups of a few episodes, frames
+appended to one mp4 stream per video feature), so memory holds about one episode at a
+time. The dataset is assembled in a hidden folder next to ``root`` and renamed into
+place by :meth:`LeRobotWriter.finalize`.
 """
 
 from __future__ import annotations

@@ -14,13 +14,14 @@ from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP, ProbabilisticActor, TanhNormal
+from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.modules.distributions.utils import rsample_and_log_prob
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
 from manipagents.modules.critics import QEnsemble, bellman_target, evaluation_mode
 from manipagents.modules.encoders import ObservationEncoder
+from manipagents.modules.heads import _mlp
 
 __all__ = ["CQLLoss", "CQLPolicy", "TanhGaussianHead", "make_tanh_gaussian_actor"]
 
@@ -44,10 +45,8 @@ class TanhGaussianHead(nn.Module):
         init_last_layer: float = 1e-3,
     ) -> None:
         super().__init__()
-        self.mlp = MLP(
-            in_features=in_features, out_features=2 * action_dim, num_cells=list(hidden_dims), activation_class=nn.ReLU
-        )
-        last = [m for m in self.mlp.modules() if isinstance(m, nn.Linear)][-1]
+        self.mlp = _mlp(in_features, 2 * action_dim, hidden_dims)
+        last = self.mlp[-1]
         nn.init.uniform_(last.weight, -init_last_layer, init_last_layer)
         nn.init.uniform_(last.bias, -init_last_layer, init_last_layer)
         self.action_dim = action_dim
@@ -145,9 +144,10 @@ class CQLLoss(LossModule):
 
     Without Lagrange (``lagrange_threshold=None``) ``alpha'`` is the constant
     ``cql_weight``, ``tau = 0`` and there is no ``loss_alpha_prime``. Target critics
-    follow ``SoftUpdate(loss, tau=5e-3)`` and are evaluated in ``eval()`` mode (robomimic). Batch size 1024 low-dim, 8 image (Tables 14, 15).
-    The rollout policy is :class:`CQLPolicy`. Bootstrapping, n-step discounts and
-    ``infinite_horizon`` are handled as in :class:`~manipagents.losses.bcq.BCQLoss`.
+    follow ``SoftUpdate(loss, tau=5e-3)`` and are evaluated in ``eval()`` mode
+    (robomimic). Batch size 1024 low-dim, 8 image (Tables 14, 15). The rollout policy is
+    :class:`CQLPolicy`. Bootstrapping, n-step discounts and ``infinite_horizon`` are
+    handled as in :class:`~manipagents.losses.bcq.BCQLoss`.
 
     Unlike TorchRL 0.14.1's ``CQLLoss``, the log-sum-exp runs over the ``3M`` actions of
     a state (not over 3 values per sampled action), the ``pi(.|s')`` actions are scored
@@ -279,7 +279,10 @@ class CQLLoss(LossModule):
 
     @torch.no_grad()
     def _proposal_actions(
-        self, current: torch.distributions.Distribution, following: torch.distributions.Distribution, action: torch.Tensor
+        self,
+        current: torch.distributions.Distribution,
+        following: torch.distributions.Distribution,
+        action: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The ``3M`` actions ``[*B, 3M, A]`` scored at ``s`` and their log-densities ``[*B, 3M]`` (detached).
 
@@ -298,7 +301,11 @@ class CQLLoss(LossModule):
     def conservative_term(
         self, q_proposals: torch.Tensor, log_densities: torch.Tensor, q_data: torch.Tensor
     ) -> torch.Tensor:
-        """``C_j`` per critic, ``[N]``, from ``Q_j(s, a_k)`` ``[N, *B, 3M, 1]``, ``log mu_k`` ``[*B, 3M]``, ``Q_j(s, a)`` ``[N, *B, 1]``."""
+        """``C_j`` per critic, ``[N]``.
+
+        From ``Q_j(s, a_k)`` ``[N, *B, 3M, 1]``, the proposals' log-densities ``[*B, 3M]``
+        and ``Q_j(s, a)`` on the dataset actions ``[N, *B, 1]``.
+        """
         logsumexp = torch.logsumexp(q_proposals.squeeze(-1) - log_densities, dim=-1)
         return self.min_q_weight * (logsumexp.flatten(1).mean(1) - q_data.flatten(1).mean(1))
 

@@ -32,10 +32,9 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import MLP
 
 from manipagents.modules.encoders import ObservationEncoder
-from manipagents.modules.heads import set_low_noise_eval
+from manipagents.modules.heads import _mlp, set_low_noise_eval
 
 __all__ = [
     "ActionSampler",
@@ -51,12 +50,11 @@ __all__ = [
 ]
 
 
-def _relu_mlp(in_features: int, out_features: int, hidden_dims: Sequence[int]) -> MLP:
-    return MLP(in_features=in_features, out_features=out_features, num_cells=list(hidden_dims), activation_class=nn.ReLU)
+def cat_broadcast(features: torch.Tensor, tensor: torch.Tensor, *, features_first: bool = True) -> torch.Tensor:
+    """Concatenate ``features [*B, F]``, broadcast over ``tensor [*B, *S, D]``, with ``tensor`` on the last dim.
 
-
-def cat_broadcast(features: torch.Tensor, tensor: torch.Tensor) -> torch.Tensor:
-    """``[features, tensor]`` along the last dim, ``features [*B, F]`` broadcast over ``tensor [*B, *S, D]``."""
+    ``[features, tensor]`` by default, ``[tensor, features]`` with ``features_first=False``.
+    """
     extra = tensor.ndim - features.ndim
     if extra < 0 or tensor.shape[: features.ndim - 1] != features.shape[:-1]:
         raise ValueError(
@@ -64,7 +62,8 @@ def cat_broadcast(features: torch.Tensor, tensor: torch.Tensor) -> torch.Tensor:
             f"{tuple(tensor.shape)}: expected the tensor's leading dims to start with {tuple(features.shape[:-1])}"
         )
     features = features.reshape(*features.shape[:-1], *([1] * extra), features.shape[-1])
-    return torch.cat([features.expand(*tensor.shape[:-1], features.shape[-1]), tensor], dim=-1)
+    features = features.expand(*tensor.shape[:-1], features.shape[-1])
+    return torch.cat([features, tensor] if features_first else [tensor, features], dim=-1)
 
 
 @contextmanager
@@ -123,7 +122,7 @@ class QNetwork(nn.Module):
         super().__init__()
         self.encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
         self.action_dim = action_dim
-        self.mlp = _relu_mlp(self.encoder.out_dim + action_dim, 1, hidden_dims)
+        self.mlp = _mlp(self.encoder.out_dim + action_dim, 1, hidden_dims)
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -219,7 +218,7 @@ class PerturbationActor(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
-        self.mlp = _relu_mlp(self.encoder.out_dim + action_dim, action_dim, hidden_dims)
+        self.mlp = _mlp(self.encoder.out_dim + action_dim, action_dim, hidden_dims)
         self.scale = scale
 
     @property

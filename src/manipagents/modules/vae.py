@@ -38,10 +38,11 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from manipagents.modules.critics import _encode, _relu_mlp, cat_broadcast
+from manipagents.modules.critics import _encode, cat_broadcast
 from manipagents.modules.encoders import ObservationEncoder
+from manipagents.modules.heads import _mlp
 
-__all__ = ["VAE", "PRIORS"]
+__all__ = ["PRIORS", "VAE"]
 
 PRIORS = ("normal", "gmm")
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -126,12 +127,12 @@ class VAE(nn.Module):
         self.encoder_condition = encoder()
         self.decoder_condition = encoder()
         feature_dim = 0 if self.encoder_condition is None else self.encoder_condition.out_dim
-        self.encoder_mlp = _relu_mlp(x_dim + feature_dim, 2 * latent_dim, encoder_dims)
-        self.decoder_mlp = _relu_mlp(latent_dim + feature_dim, x_dim, decoder_dims)
+        self.encoder_mlp = _mlp(x_dim + feature_dim, 2 * latent_dim, encoder_dims)
+        self.decoder_mlp = _mlp(latent_dim + feature_dim, x_dim, decoder_dims)
         if prior == "gmm":
             self.prior_condition = encoder()
             outputs = num_modes * 2 * latent_dim + (num_modes if learn_mode_weights else 0)
-            self.prior_mlp = _relu_mlp(feature_dim, outputs, prior_dims)
+            self.prior_mlp = _mlp(feature_dim, outputs, prior_dims)
         self.in_keys: list[NestedKey] = [] if self.encoder_condition is None else list(self.encoder_condition.in_keys)
 
     def _features(self, encoder: ObservationEncoder | None, condition: Condition) -> torch.Tensor | None:
@@ -162,7 +163,7 @@ class VAE(nn.Module):
     def decode(self, z: torch.Tensor, condition: Condition = None) -> torch.Tensor:
         """``x_hat`` for latents ``z [*B, *S, latent_dim]`` and a condition of batch ``[*B]``."""
         features = self._features(self.decoder_condition, condition)
-        out = self.decoder_mlp(z if features is None else cat_broadcast(features, z))
+        out = self.decoder_mlp(z if features is None else cat_broadcast(features, z, features_first=False))
         return torch.tanh(out) if self.output_squash == "tanh" else out
 
     def prior_parameters(self, condition: Condition) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -179,7 +180,9 @@ class VAE(nn.Module):
             log_weights = torch.full((*lead, k), -math.log(k), dtype=out.dtype, device=out.device)
         return means, logvars.clamp(*self.logvar_range), log_weights
 
-    def kl(self, mean: torch.Tensor, logvar: torch.Tensor, z: torch.Tensor, condition: Condition = None) -> torch.Tensor:
+    def kl(
+        self, mean: torch.Tensor, logvar: torch.Tensor, z: torch.Tensor, condition: Condition = None
+    ) -> torch.Tensor:
         """``KL(q(z | x, c) || p(z | c))`` per sample, ``[*B]``; ``z`` is used by the GMM estimate only."""
         if self.prior == "normal":
             return 0.5 * (mean.square() + logvar.exp() - 1.0 - logvar).sum(-1)

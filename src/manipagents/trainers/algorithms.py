@@ -25,7 +25,7 @@ from torchrl.objectives import LossModule, SoftUpdate
 
 from manipagents.data.errors import suggest
 
-from .config import BCConfig, BCRNNConfig, ConfigError, TrainConfig, algorithm_config_class
+from .config import BCConfig, BCQConfig, BCRNNConfig, CQLConfig, ConfigError, TrainConfig, algorithm_config_class
 
 __all__ = [
     "AlgorithmParts",
@@ -249,4 +249,138 @@ def build_bc_rnn(config: TrainConfig, spec: DataSpec, source: Any = None) -> Alg
         sample_keys=[*spec.obs_shapes, "action"],
         sampler_kwargs={"seq_len": rnn.seq_len},
         env_transforms=[policy.make_tensordict_primer()],
+    )
+
+
+def _transition_keys(spec: DataSpec, source: Any) -> tuple[list[NestedKey], str]:
+    """Entries a transition batch needs, and the flag that cuts the bootstrap.
+
+    Next observations stored in the dataset are read as is (the others are gathered
+    from the next frame by the sampler); ``("next", "terminated")`` cuts the bootstrap
+    when the dataset has it, else ``("next", "done")`` (robomimic's ``dones``).
+    """
+    present = set(source.as_tensordict().keys(True, True)) if source is not None else set()
+    keys: list[NestedKey] = [*spec.obs_shapes, "action", ("next", "reward"), ("next", "done")]
+    keys += [("next", *_as_tuple(k)) for k in spec.obs_shapes if ("next", *_as_tuple(k)) in present]
+    if ("next", "terminated") in present:
+        keys.append(("next", "terminated"))
+        return keys, "terminated"
+    return keys, "done"
+
+
+def _as_tuple(key: NestedKey) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def _params(params: Any) -> list[torch.nn.Parameter]:
+    """The trainable entries of a loss's ``TensorDictParams`` (its buffers left out)."""
+    return [p for p in params.values(True, True) if isinstance(p, torch.nn.Parameter)]
+
+
+@register_algorithm("bcq")
+def build_bcq(config: TrainConfig, spec: DataSpec, source: Any = None) -> AlgorithmParts:
+    """BCQ (robomimic App. C.2, Tables 10-11): VAE (or GMM) action sampler, critic
+    ensemble, optional perturbation actor; argmax-Q over sampled actions at rollout."""
+    from manipagents.losses import BCQLoss
+    from manipagents.modules import make_actor
+    from manipagents.modules.critics import ArgmaxQPolicy, PerturbationActor, PolicySampler, make_qvalue_ensemble
+    from manipagents.modules.vae import VAE
+
+    algo: BCQConfig = config.algo
+    shapes, enc = dict(spec.obs_shapes), encoder_kwargs(config)
+    if algo.action_sampler == "vae":
+        sampler = VAE(
+            spec.action_dim,
+            shapes,
+            latent_dim=algo.vae_latent_dim,
+            encoder_dims=algo.vae_dims,
+            decoder_dims=algo.vae_dims,
+            prior=algo.vae_prior,
+            prior_dims=algo.vae_dims,
+            output_squash="tanh",
+            **enc,
+        )
+    else:
+        sampler = PolicySampler(
+            make_actor(shapes, spec.action_dim, head="gmm", mlp_dims=algo.vae_dims, num_modes=algo.gmm_num_modes, encoder_kwargs=enc)
+        )
+    critic = make_qvalue_ensemble(shapes, spec.action_dim, num_critics=algo.num_critics, hidden_dims=algo.critic_dims, **enc)
+    actor = (
+        PerturbationActor(shapes, spec.action_dim, algo.actor_dims, scale=algo.perturbation_scale, **enc)
+        if algo.perturbation
+        else None
+    )
+    loss = BCQLoss(
+        sampler,
+        critic,
+        actor,
+        kl_weight=algo.vae_kl_weight,
+        ensemble_weight=algo.ensemble_weight,
+        num_action_samples=algo.num_action_samples,
+        gamma=algo.gamma,
+        infinite_horizon=algo.infinite_horizon,
+    )
+    keys, terminated = _transition_keys(spec, source)
+    loss.set_keys(terminated=terminated)
+    clip = algo.max_grad_norm
+    optimizers = [
+        OptimizerGroup("action_sampler", adam(_params(loss.action_sampler_params), algo.action_sampler_lr), ("loss_action_sampler",), clip),
+        OptimizerGroup("critic", adam(_params(loss.qvalue_network_params), algo.critic_lr), ("loss_qvalue",), clip),
+    ]
+    if actor is not None:
+        optimizers.append(OptimizerGroup("actor", adam(_params(loss.actor_network_params), algo.actor_lr), ("loss_actor",), clip))
+    return AlgorithmParts(
+        loss=loss,
+        optimizers=optimizers,
+        policy=ArgmaxQPolicy(sampler, critic, actor, num_samples=algo.num_eval_action_samples),
+        sample_kind="transition",
+        sample_keys=keys,
+        sampler_kwargs={"n_step": algo.n_step, "gamma": algo.gamma},
+        validation_keys=("loss_action_sampler", "loss_qvalue"),
+        updaters=[SoftUpdate(loss, tau=algo.tau)],
+    )
+
+
+@register_algorithm("cql")
+def build_cql(config: TrainConfig, spec: DataSpec, source: Any = None) -> AlgorithmParts:
+    """CQL-Lagrange (robomimic App. C.3, Tables 14-15): tanh-Gaussian actor, critic
+    ensemble, automatic entropy weight and Lagrange multiplier; the actor's mean at rollout."""
+    from manipagents.losses import CQLLoss, CQLPolicy, make_tanh_gaussian_actor
+    from manipagents.modules.critics import make_qvalue_ensemble
+
+    algo: CQLConfig = config.algo
+    shapes, enc = dict(spec.obs_shapes), encoder_kwargs(config)
+    actor = make_tanh_gaussian_actor(shapes, spec.action_dim, algo.actor_dims, **enc)
+    critic = make_qvalue_ensemble(shapes, spec.action_dim, num_critics=algo.num_critics, hidden_dims=algo.critic_dims, **enc)
+    loss = CQLLoss(
+        actor,
+        critic,
+        gamma=algo.gamma,
+        num_random=algo.num_random,
+        target_entropy="auto" if algo.target_entropy is None else algo.target_entropy,
+        lagrange_threshold=algo.lagrange_threshold,
+        cql_weight=algo.cql_weight,
+        deterministic_backup=algo.deterministic_backup,
+        bc_start_steps=algo.bc_start_steps,
+        infinite_horizon=algo.infinite_horizon,
+    )
+    keys, terminated = _transition_keys(spec, source)
+    loss.set_keys(terminated=terminated)
+    clip = algo.max_grad_norm
+    optimizers = [
+        OptimizerGroup("actor", adam(_params(loss.actor_network_params), algo.actor_lr), ("loss_actor",), clip),
+        OptimizerGroup("critic", adam(_params(loss.qvalue_network_params), algo.critic_lr), ("loss_qvalue",), clip),
+        OptimizerGroup("alpha", adam([loss.log_alpha], algo.actor_lr), ("loss_alpha",)),
+    ]
+    if algo.lagrange_threshold is not None:
+        optimizers.append(OptimizerGroup("alpha_prime", adam([loss.log_alpha_prime], algo.critic_lr), ("loss_alpha_prime",)))
+    return AlgorithmParts(
+        loss=loss,
+        optimizers=optimizers,
+        policy=CQLPolicy(actor),
+        sample_kind="transition",
+        sample_keys=keys,
+        sampler_kwargs={"n_step": algo.n_step, "gamma": algo.gamma},
+        validation_keys=("loss_qvalue",),
+        updaters=[SoftUpdate(loss, tau=algo.tau)],
     )

@@ -36,6 +36,8 @@ __all__ = [
     "RNNConfig",
     "BCConfig",
     "BCRNNConfig",
+    "BCQConfig",
+    "CQLConfig",
     "register_algorithm_config",
     "algorithm_config_class",
     "algorithm_names",
@@ -237,6 +239,98 @@ class BCRNNConfig(BCConfig):
     count_padding: bool = False
 
 
+@dataclass
+class BCQConfig:
+    """BCQ (robomimic App. C.2, Tables 10-11, 19).
+
+    Attributes:
+        critic_lr: CLR, Adam learning rate of the critic ensemble.
+        action_sampler_lr: ASLR, learning rate of the action sampler.
+        actor_lr: learning rate of the perturbation actor (robomimic: 1e-3).
+        critic_dims: critic MLP hidden sizes.
+        num_critics: critics in the ensemble.
+        perturbation: use the perturbation actor ("Perturb Actor").
+        actor_dims: perturbation-actor MLP hidden sizes.
+        perturbation_scale: bound of the perturbation (0.05).
+        action_sampler: ``"vae"`` or ``"gmm"`` (Table 19's GMM sampler, a BC-GMM actor).
+        vae_kl_weight / vae_dims / vae_latent_dim / vae_prior: the VAE sampler
+            (KL weight, encoder/decoder/prior hidden sizes, latent size 14, ``"normal"``
+            or observation-conditioned ``"gmm"`` prior).
+        gmm_num_modes: modes of the GMM sampler.
+        tau: target-network soft-update rate.
+        num_action_samples: sampler draws per next state in the target (training).
+        num_eval_action_samples: candidates of the argmax-Q rollout policy.
+        ensemble_weight: lambda of the min/max target mix (0.75).
+        gamma: discount.
+        n_step: n-step returns.
+        infinite_horizon: treat terminal states as absorbing.
+        max_grad_norm: gradient-norm clipping of every network (None: none).
+    """
+
+    critic_lr: float = 1e-4
+    action_sampler_lr: float = 1e-4
+    actor_lr: float = 1e-3
+    critic_dims: tuple[int, ...] = (300, 400)
+    num_critics: int = 2
+    perturbation: bool = False
+    actor_dims: tuple[int, ...] = (300, 400)
+    perturbation_scale: float = 0.05
+    action_sampler: Literal["vae", "gmm"] = "vae"
+    vae_kl_weight: float = 0.05
+    vae_dims: tuple[int, ...] = (300, 400)
+    vae_latent_dim: int = 14
+    vae_prior: Literal["normal", "gmm"] = "normal"
+    gmm_num_modes: int = 5
+    tau: float = 5e-4
+    num_action_samples: int = 10
+    num_eval_action_samples: int = 100
+    ensemble_weight: float = 0.75
+    gamma: float = 0.99
+    n_step: int = 1
+    infinite_horizon: bool = False
+    max_grad_norm: float | None = None
+
+
+@dataclass
+class CQLConfig:
+    """CQL with the Lagrange dual (robomimic App. C.3, Tables 14-15).
+
+    Attributes:
+        critic_lr: Q-network learning rate (also the Lagrange multiplier's).
+        actor_lr: policy learning rate (also the entropy weight's).
+        critic_dims / actor_dims: MLP hidden sizes.
+        num_critics: critics in the ensemble.
+        deterministic_backup: drop the entropy term from the target.
+        bc_start_steps: gradient steps with the BC actor objective first.
+        lagrange_threshold: tau of the Lagrange variant (None: fixed ``cql_weight``).
+        cql_weight: the conservative weight without Lagrange.
+        num_random: actions per proposal distribution in the log-sum-exp (3x in total).
+        target_entropy: entropy target (None: ``-|A|``).
+        tau: target-network soft-update rate.
+        gamma: discount.
+        n_step: n-step returns.
+        infinite_horizon: treat terminal states as absorbing.
+        max_grad_norm: gradient-norm clipping of every network (None: none).
+    """
+
+    critic_lr: float = 1e-3
+    actor_lr: float = 3e-4
+    critic_dims: tuple[int, ...] = (300, 400)
+    actor_dims: tuple[int, ...] = (300, 400)
+    num_critics: int = 2
+    deterministic_backup: bool = True
+    bc_start_steps: int = 0
+    lagrange_threshold: float | None = 5.0
+    cql_weight: float = 1.0
+    num_random: int = 10
+    target_entropy: float | None = None
+    tau: float = 5e-3
+    gamma: float = 0.99
+    n_step: int = 1
+    infinite_horizon: bool = False
+    max_grad_norm: float | None = None
+
+
 _ALGORITHM_CONFIGS: dict[str, type] = {}
 
 
@@ -266,6 +360,8 @@ def algorithm_config_class(name: str) -> type:
 
 register_algorithm_config("bc", BCConfig)
 register_algorithm_config("bc_rnn", BCRNNConfig)
+register_algorithm_config("bcq", BCQConfig)
+register_algorithm_config("cql", CQLConfig)
 
 
 # --------------------------------------------------------------------------- the run

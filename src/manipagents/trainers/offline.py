@@ -589,8 +589,8 @@ def train(
     names = observation_keys(config, source)
     spec = data_spec(source, names)
     seed_everything(config.seed)
-    parts = build_algorithm(config, spec, source)
-    parts.loss.to(device)
+    with device:  # networks and optimiser states are created on the training device
+        parts = build_algorithm(config, spec, source)
     context.broadcast_module(parts.loss)
     seed_everything(derive_seed(config.seed, 0, context.rank))
     normalizer = make_normalizer(config, source, spec)
@@ -712,9 +712,9 @@ def load_policy(path: str | Path, *, device: str | torch.device = "cpu") -> Load
     """Rebuild the networks of a checkpoint from its config and specs (no dataset needed)."""
     payload = load_checkpoint(path, device)
     config = config_from_dict(payload["config"])
-    parts = build_algorithm(config, DataSpec.from_dict(payload["specs"]), None)
+    with torch.device(device):
+        parts = build_algorithm(config, DataSpec.from_dict(payload["specs"]), None)
     parts.loss.load_state_dict(payload["model"])
-    parts.loss.to(device)
     parts.policy.eval()
     normalizer = normalizer_from_state(payload["normalizer"])
     if normalizer is not None:

@@ -15,10 +15,15 @@ from collections.abc import Callable
 
 from manipagents.data.errors import suggest
 
+# The hierarchical algorithms (HBC, Table 12; IRIS, Table 13) register their presets
+# from their own module with ``register_preset("hbc/low_dim/ph", factory)``.
+
 from .config import (
     ActorConfig,
     BCConfig,
+    BCQConfig,
     BCRNNConfig,
+    CQLConfig,
     ConfigError,
     EvalConfig,
     ObservationConfig,
@@ -119,9 +124,47 @@ def _bc_rnn(obs_mode: str, dataset_type: str) -> TrainConfig:
     return _base("bc_rnn", obs_mode, dataset_type, algo)
 
 
+def _bcq(obs_mode: str, dataset_type: str) -> TrainConfig:
+    """Tables 10 (low-dim) and 11 (image): VAE sampler (latent 14), 2 critics, lambda 0.75,
+    [10, 100] action samples; MH: [1024, 1024] networks and a GMM prior; MG: LRs 1e-3,
+    tau 5e-3 (low-dim MG: perturbation actor on)."""
+    image, mh, mg = obs_mode == "image", dataset_type == "mh", dataset_type == "mg"
+    big = (1024, 1024)
+    algo = BCQConfig(
+        critic_lr=1e-3 if mg or (image and dataset_type == "ph") else 1e-4,
+        action_sampler_lr=1e-3 if mg else 1e-4,
+        critic_dims=big if mh else (300, 400),
+        actor_dims=big if mh else (300, 400),
+        perturbation=mg and not image,
+        vae_kl_weight=0.5 if mg or (mh and not image) else 0.05,
+        vae_dims=big if image or mh else (300, 400),
+        vae_prior="gmm" if mh else "normal",
+        tau=5e-3 if mg else 5e-4,
+        num_action_samples=10,
+        num_eval_action_samples=100,
+    )
+    return _base("bcq", obs_mode, dataset_type, algo)
+
+
+def _cql(obs_mode: str, dataset_type: str) -> TrainConfig:
+    """Tables 14 (low-dim) and 15 (image): Q LR 1e-3 / policy LR 3e-4 (image: 1e-4 both),
+    deterministic backup, Lagrange with tau=5, actor [300, 400], batch 1024 (image: 8)."""
+    image = obs_mode == "image"
+    algo = CQLConfig(
+        critic_lr=1e-4 if image else 1e-3,
+        actor_lr=1e-4 if image else 3e-4,
+        actor_dims=(300, 400),
+        critic_dims=(300, 400),
+        deterministic_backup=True,
+        bc_start_steps=0,
+        lagrange_threshold=5.0,
+    )
+    return _base("cql", obs_mode, dataset_type, algo, batch_size=8 if image else 1024)
+
+
 for _obs_mode in ("low_dim", "image"):
     for _dataset_type in DATASET_TYPES:
-        for _algorithm, _factory in (("bc", _bc), ("bc_rnn", _bc_rnn)):
+        for _algorithm, _factory in (("bc", _bc), ("bc_rnn", _bc_rnn), ("bcq", _bcq), ("cql", _cql)):
             register_preset(
                 f"{_algorithm}/{_obs_mode}/{_dataset_type}",
                 lambda f=_factory, o=_obs_mode, d=_dataset_type: f(o, d),

@@ -8,7 +8,7 @@
 <mujoco>
   <default>
     <default class="finger">
-      <geom type="box" friction="1.5 0.01 0.0002" condim="4" rgba="0.2 0.2 0.2 1"
+      <geom type="box" friction="1.5 0.05 0.0002" condim="4" rgba="0.2 0.2 0.2 1"
             contype="2" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
       <joint type="slide" axis="0 1 0" damping="5" armature="0.01"/>
     </default>
@@ -44,7 +44,7 @@
     <weld name="hand_weld" body1="hand_target" body2="hand" solref="0.02 1" solimp="0.99 0.999 0.001"/>
   </equality>
   <actuator>
-    <position name="finger_left" joint="finger_left" kp="400" ctrlrange="0 0.04" forcerange="-30 30"/>
-    <position name="finger_right" joint="finger_right" kp="400" ctrlrange="-0.04 0" forcerange="-30 30"/>
+    <position name="finger_left" joint="finger_left" kp="1000" ctrlrange="0 0.04" forcerange="-40 40"/>
+    <position name="finger_right" joint="finger_right" kp="1000" ctrlrange="-0.04 0" forcerange="-40 40"/>
   </actuator>
 </mujoco>

@@ -9,7 +9,7 @@
   </asset>
   <worldbody>
     <body name="peg" pos="0.23 0.1 0.8">
-      <geom name="peg" type="box" pos="0 0 0.05" size="0.015 0.015 0.05" material="peg"/>
+      <geom name="peg" type="box" pos="0 0 0.05" size="0.0125 0.0125 0.05" material="peg"/>
     </body>
     <body name="nut" pos="-0.11 0.17 0.81">
       <freejoint name="nut_free"/>

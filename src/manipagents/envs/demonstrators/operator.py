@@ -147,7 +147,8 @@ class ScriptedOperator:
             return
         reached = np.linalg.norm(target - eef) < phase.tolerance
         if phase.name == "approach":
-            reached = reached and abs(self._grasp_yaw - self._yaw) < 0.08
+            turn = (self._grasp_yaw - self._yaw + np.pi) % (2 * np.pi) - np.pi
+            reached = reached and abs(turn) < 0.08
         if self._hold_left is None and reached:
             self._hold_left = phase.hold
         if self._hold_left is None:
@@ -182,18 +183,18 @@ class ScriptedOperator:
         p = self.profile
         action = np.zeros(7)
         distance = 0.0
+        limit = POS_SCALE if fast else p.speed * max(p.slowdown**self.failures, _MIN_SLOWDOWN)
         if target is not None:
             error = target - np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
             distance = float(np.linalg.norm(error))
             step = p.gain * error
-            limit = POS_SCALE if fast else p.speed * max(p.slowdown**self.failures, _MIN_SLOWDOWN)
             if p.gain * distance > limit:
                 step *= limit / (p.gain * distance)
             action[:3] = step / POS_SCALE
         if p.noise > 0:
             # motor noise grows with the distance still to cover: fine positioning is steadier
             scale = 0.1 + 0.9 * min(distance / _NOISE_DISTANCE, 1.0)
-            fresh = self.rng.normal(0.0, p.noise * scale, 3)
+            fresh = self.rng.normal(0.0, p.noise * scale * limit / POS_SCALE, 3)
             self._noise = p.noise_corr * self._noise + np.sqrt(1.0 - p.noise_corr**2) * fresh
             action[:3] += self._noise
         yaw = self._grasp_yaw if self._grasp_yaw is not None else self._yaw

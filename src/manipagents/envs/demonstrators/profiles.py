@@ -27,7 +27,8 @@ class OperatorProfile:
         name: profile name recorded in datasets.
         speed: largest end-effector displacement commanded per 50 ms step.
         gain: fraction of the remaining distance commanded per step (before ``speed``).
-        noise: standard deviation of the temporally correlated action noise (action units).
+        noise: standard deviation of the temporally correlated motion noise, as a fraction
+            of ``speed`` (scaled down near the target: fine positioning is steadier).
         noise_corr: correlation of that noise between consecutive steps (0 = white).
         aim_error: standard deviation of the per-attempt grasp aiming error.
         early_close: probability that an attempt closes the gripper too early, above the
@@ -64,17 +65,17 @@ class OperatorProfile:
 
 
 PROFILES: dict[str, OperatorProfile] = {
-    "ph": OperatorProfile("ph", speed=0.01, gain=0.4, noise=0.02, aim_error=0.001, settle=5),
+    "ph": OperatorProfile("ph", speed=0.01, gain=0.4, noise=0.1, aim_error=0.001, settle=5),
     "better": OperatorProfile(
-        "better", speed=0.0075, gain=0.4, noise=0.04, aim_error=0.003, early_close=0.08,
+        "better", speed=0.0075, gain=0.4, noise=0.35, aim_error=0.003, early_close=0.08,
         hesitation=0.12, hesitation_growth=0.15, pause=(3, 8), settle=5, slowdown=0.9,
     ),
     "okay": OperatorProfile(
-        "okay", speed=0.0065, gain=0.35, noise=0.06, aim_error=0.004, early_close=0.18,
+        "okay", speed=0.0065, gain=0.35, noise=0.45, aim_error=0.004, early_close=0.18,
         hesitation=0.2, hesitation_growth=0.2, pause=(4, 12), settle=6, slowdown=0.85,
     ),
     "worse": OperatorProfile(
-        "worse", speed=0.0055, gain=0.3, noise=0.08, aim_error=0.005, early_close=0.2,
+        "worse", speed=0.0055, gain=0.3, noise=0.55, aim_error=0.005, early_close=0.2,
         hesitation=0.3, hesitation_growth=0.25, pause=(6, 18), settle=8, slowdown=0.8,
     ),
 }
@@ -126,7 +127,7 @@ def mg_profile(competence: float) -> OperatorProfile:
         name="mg",
         speed=0.03,
         gain=0.5,
-        noise=0.08 + 0.6 * (1.0 - c),
+        noise=0.15 + 0.8 * (1.0 - c),
         noise_corr=0.5,
         aim_error=0.002 + 0.03 * (1.0 - c),
         early_close=0.05 + 0.6 * (1.0 - c),

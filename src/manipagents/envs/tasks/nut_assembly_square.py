@@ -15,7 +15,7 @@ class NutAssemblySquare(ManipulationEnv):
     """Grasp the square nut by its handle and fit it over the square peg.
 
     The nut is a square ring (5 cm hole, 2 cm thick) with a 6 cm handle; the peg is a
-    3 cm x 3 cm x 10 cm post at ``(0.23, 0.10)``. Initial state: nut centre uniform in
+    2.5 cm x 2.5 cm x 10 cm post at ``(0.23, 0.10)``. Initial state: nut centre uniform in
     ``x in [-0.115, -0.11], y in [0.11, 0.225]`` with a uniformly random rotation about z
     (robosuite's ranges). Success (robosuite's ``on_peg``): the ring centre within 3 cm
     of the peg axis in x and y and below 5 cm above the table, i.e. around the peg.

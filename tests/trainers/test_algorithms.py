@@ -1,0 +1,92 @@
+"""The algorithm registry: every algorithm's parts are consistent and drive the trainer."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from manipagents.trainers import OfflineTrainer, build_algorithm, get_preset
+from manipagents.trainers.algorithms import algorithm_builders
+from manipagents.trainers.config import apply_overrides
+from manipagents.trainers.evaluation import RolloutPolicy
+from manipagents.trainers.offline import data_spec, make_eval_env, observation_keys
+
+from .synthetic import SyntheticSource
+
+TINY = {
+    "bc": ["algo.actor.mlp_dims=[16]"],
+    "bc_rnn": ["algo.rnn.hidden_size=16"],
+    "bcq": ["algo.critic_dims=[16]", "algo.vae_dims=[16]", "algo.actor_dims=[16]", "algo.perturbation=true"],
+    "cql": ["algo.critic_dims=[16]", "algo.actor_dims=[16]"],
+}
+
+
+def _parts(name: str, source: SyntheticSource):
+    cfg = apply_overrides(get_preset(f"{name}/low_dim/ph"), TINY[name])
+    spec = data_spec(source, observation_keys(cfg, source))
+    return cfg, spec, build_algorithm(cfg, spec, source)
+
+
+def test_every_registered_algorithm_has_presets_and_tiny_settings():
+    assert set(algorithm_builders()) == set(TINY)
+
+
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_optimisers_partition_the_trainable_parameters(name):
+    source = SyntheticSource()
+    cfg, spec, parts = _parts(name, source)
+    owned = [p for group in parts.optimizers for p in group.parameters]
+    assert len({id(p) for p in owned}) == len(owned), "no parameter belongs to two optimisers"
+    trainable = {id(p) for p in parts.loss.parameters() if p.requires_grad}
+    assert {id(p) for p in owned} == trainable, "every trainable parameter has exactly one optimiser"
+
+    from manipagents.data.replay import make_replay_buffer
+
+    batch = make_replay_buffer(
+        source, parts.sample_kind, batch_size=8, keys=parts.sample_keys, seed=0, **parts.sampler_kwargs
+    ).sample()
+    out = parts.loss(batch)
+    for group in parts.optimizers:
+        assert set(group.loss_keys) <= set(out.keys()), f"{group.name} owns terms the loss does not return"
+    assert set(parts.validation_keys) <= set(out.keys())
+
+    # one step of the trainer moves every group's parameters and soft-updates the targets
+    trainer = OfflineTrainer(cfg, parts, spec, train_buffer=None)
+    before = {id(p): p.detach().clone() for p in owned}
+    targets = {
+        name: (getattr(parts.loss, f"target_{name}_params").clone(), getattr(parts.loss, f"{name}_params"))
+        for name in ("qvalue_network",)
+        if hasattr(parts.loss, f"target_{name}_params") and parts.updaters
+    }
+    trainer.optimize(batch)
+    for group in parts.optimizers:
+        moved = any(not torch.equal(before[id(p)], p.detach()) for p in group.parameters)
+        assert moved, f"optimiser {group.name} did not change its parameters"
+    for name, (old_target, online) in targets.items():
+        tau = cfg.algo.tau
+        expected = old_target.apply(lambda t, o: (1 - tau) * t + tau * o.detach(), online)
+        new_target = getattr(parts.loss, f"target_{name}_params")
+        assert all(torch.allclose(new_target.get(k), expected.get(k), atol=1e-7) for k in expected.keys(True, True))
+
+
+@pytest.mark.parametrize("name", sorted(TINY))
+def test_rollout_policy_runs_in_the_evaluation_env(name):
+    source = SyntheticSource()
+    cfg, spec, parts = _parts(name, source)
+    cfg = apply_overrides(cfg, ["env=Lift", "eval.horizon=3"])
+    env = make_eval_env(cfg, parts, num_envs=2, obs_mode="low_dim", seed=0)
+    parts.policy.eval()
+    with torch.no_grad():
+        rollout = env.rollout(5, RolloutPolicy(parts.policy), break_when_any_done=False)
+    env.close()
+    assert rollout["action"].shape == (2, 5, 7) and rollout["action"].abs().max() <= 1.0
+    assert rollout["next", "truncated"][:, 2].all(), "episodes end at the horizon"
+
+
+def test_sampler_kinds_follow_the_algorithm():
+    source = SyntheticSource()
+    kinds = {name: _parts(name, source)[2] for name in TINY}
+    assert kinds["bc"].sample_kind == "step"
+    assert (kinds["bc_rnn"].sample_kind, kinds["bc_rnn"].sampler_kwargs) == ("sequence", {"seq_len": 10})
+    assert kinds["bcq"].sample_kind == kinds["cql"].sample_kind == "transition"
+    assert kinds["bc_rnn"].env_transforms and not kinds["bc"].env_transforms
