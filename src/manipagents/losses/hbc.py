@@ -73,8 +73,8 @@ class HBCLoss(LossModule):
             mlp_dims=(), rnn={"hidden_size": 400}, goal_shapes=subgoal_shapes)``.
         kl_weight: ``beta`` (5e-4).
         mode: ``"separate"`` or ``"cascade"`` (see above).
-        loss_function: the actor's BC loss (``"l2"`` for deterministic actors by default,
-            ``"nll"`` for distributional ones).
+        loss_function, l1_weight, cos_weight: the actor's BC loss, as in
+            :class:`~manipagents.losses.BCLoss` (MSE for deterministic actors by default).
         count_padding: average the actor loss over padded window steps too (robomimic).
 
     Examples:
@@ -123,13 +123,18 @@ class HBCLoss(LossModule):
         kl_weight: float = 5e-4,
         mode: Literal["separate", "cascade"] = "separate",
         loss_function: Literal["nll", "l2", "l1", "smooth_l1"] | None = None,
+        l1_weight: float = 0.0,
+        cos_weight: float = 0.0,
         count_padding: bool = False,
     ) -> None:
         super().__init__()
         if mode not in HBC_MODES:
             raise ValueError(f"unknown mode {mode!r}: expected one of {HBC_MODES}")
         self.planner = planner
-        self.actor_loss = BCRNNLoss(actor_network, loss_function=loss_function, count_padding=count_padding)
+        self.actor_loss = BCRNNLoss(
+            actor_network, loss_function=loss_function, l1_weight=l1_weight, cos_weight=cos_weight,
+            count_padding=count_padding,
+        )
         self.kl_weight = kl_weight
         self.mode = mode
 

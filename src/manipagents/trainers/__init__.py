@@ -37,6 +37,7 @@ from manipagents.trainers.evaluation import RolloutPolicy, evaluate, record_vide
 from manipagents.trainers.logging import RunLogger, make_logger, plot_learning_curves, write_video
 from manipagents.trainers.offline import OfflineTrainer, TrainResult, load_policy, resume, train
 from manipagents.trainers.presets import get_preset, preset_names, register_preset, rollout_horizon
+from manipagents.trainers.hierarchical import HBCConfig, IRISConfig, PlannerConfig  # registers hbc and iris
 from manipagents.trainers.selection import EvalResult, PolicySelection
 
 __all__ = [

@@ -30,14 +30,16 @@ def check_semantics(rollout):
     action, executed = rollout["action"], rollout["next", "action_executed"]
     dropped, first = rollout["next", "action_dropped"][..., 0], rollout["step_count"][..., 0] == 0
     # what the env executed is what is recorded
-    assert torch.equal(rollout["next", *RECEIVED], executed)
+    assert torch.equal(rollout[("next", *RECEIVED)], executed)
     # kept: the policy's action; dropped: the previous executed action; never dropped first
     assert torch.equal(executed[~dropped], action[~dropped])
     assert not dropped[first].any()
     previous = torch.cat([torch.zeros_like(executed[..., :1, :]), executed[..., :-1, :]], dim=-2)
     assert torch.equal(executed[dropped], previous[dropped])
     # the root entry is the last executed action, i.e. the transform's state
-    assert torch.equal(rollout["action_executed"][..., 1:, :][~first[..., 1:]], previous[..., 1:, :][~first[..., 1:]])
+    assert torch.equal(
+        rollout["action_executed"][..., 1:, :][~first[..., 1:]], previous[..., 1:, :][~first[..., 1:]]
+    )
 
 
 @pytest.mark.parametrize("p", [0.5, 0.2])

@@ -1,6 +1,5 @@
 """All transforms together: specs, recurrent policies, batched envs, collectors and seeding."""
 
-import pytest
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
 from torchrl.collectors import Collector
@@ -26,11 +25,9 @@ def robustness_transforms(seed=None):
 
 
 def make_env(horizon=6, seed=None):
-    return TransformedEnv(ToyEnv(horizon=horizon), Compose(InitTracker(), StepCounter(), *robustness_transforms(seed)))
-
-
-def make_seeded_env(horizon=6):
-    return make_env(horizon)
+    return TransformedEnv(
+        ToyEnv(horizon=horizon), Compose(InitTracker(), StepCounter(), *robustness_transforms(seed))
+    )
 
 
 def recurrent_policy():
@@ -41,7 +38,9 @@ def recurrent_policy():
         out_keys=["features"],
     )
     lstm = LSTMModule(input_size=8 * 8 * 3 + 3, hidden_size=16, in_key="features", out_key="embedding")
-    head = TensorDictModule(torch.nn.Sequential(torch.nn.Linear(16, 7), torch.nn.Tanh()), ["embedding"], ["action"])
+    head = TensorDictModule(
+        torch.nn.Sequential(torch.nn.Linear(16, 7), torch.nn.Tanh()), ["embedding"], ["action"]
+    )
     return TensorDictSequential(encoder, lstm, head), lstm.make_tensordict_primer()
 
 
@@ -70,7 +69,7 @@ def test_specs_and_recurrent_policy_with_init_tracker_step_counter_and_primer():
     rollout = env.rollout(20, policy, break_when_any_done=False)
     assert rollout[IMAGE].shape == (20, 8, 8, 3)
     # the executed action is what the env received; the recurrent state restarts with each episode
-    assert torch.equal(rollout["next", "action_executed"], rollout["next", *RECEIVED])
+    assert torch.equal(rollout["next", "action_executed"], rollout[("next", *RECEIVED)])
     starts = rollout["is_init"][:, 0]
     assert starts.sum() == 4 and torch.equal(starts, rollout["step_count"][:, 0] == 0)
     assert not rollout["recurrent_state_h"][starts].any() and rollout["recurrent_state_h"][~starts].any()
@@ -85,8 +84,8 @@ def test_batched_envs_with_transforms_inside_and_outside_pass_check_env_specs():
     for env in (inside, outside):
         check_env_specs(env)
         rollout = env.rollout(15, break_when_any_done=False)
-        assert torch.equal(rollout["next", "action_executed"], rollout["next", *RECEIVED])
-        assert rollout["next", *IMAGE].shape == (2, 15, 8, 8, 3)
+        assert torch.equal(rollout["next", "action_executed"], rollout[("next", *RECEIVED)])
+        assert rollout[("next", *IMAGE)].shape == (2, 15, 8, 8, 3)
         assert not (rollout["step_count"][0] == rollout["step_count"][1]).all()
 
 
@@ -94,11 +93,11 @@ def test_collector_data_keeps_the_transform_semantics():
     env = SerialEnv(2, [lambda h=h: make_env(h) for h in (4, 6)])
     collector = Collector(env, policy=None, frames_per_batch=40, total_frames=80)
     for batch in collector:
-        assert torch.equal(batch["next", "action_executed"], batch["next", *RECEIVED])
+        assert torch.equal(batch["next", "action_executed"], batch[("next", *RECEIVED)])
         dropped = batch["next", "action_dropped"][..., 0]
         assert torch.equal(batch["next", "action_executed"][~dropped], batch["action"][~dropped])
         for key in STATE_KEYS:
-            assert key in batch.keys()
+            assert key in batch
     collector.shutdown()
 
 
@@ -112,7 +111,9 @@ def test_seeded_transforms_reproduce_regardless_of_the_global_generator():
     assert_same(runs[0], runs[1])
     other = make_env(seed=20)
     other.set_seed(0)
-    assert not (rollout_values(other.rollout(25, deterministic_policy(), break_when_any_done=False)) == runs[0]).all()
+    assert not (
+        rollout_values(other.rollout(25, deterministic_policy(), break_when_any_done=False)) == runs[0]
+    ).all()
 
 
 def test_unseeded_transforms_follow_torch_manual_seed():
@@ -126,13 +127,12 @@ def test_unseeded_transforms_follow_torch_manual_seed():
     assert not (run(3) == run(4)).all()
 
 
-@pytest.mark.slow
 def test_parallel_env_is_seeded_by_env_set_seed():
     """ParallelEnv.set_seed seeds every worker, so transforms inside the workers reproduce."""
 
     def run(global_seed):
         torch.manual_seed(global_seed)
-        env = ParallelEnv(2, make_seeded_env, mp_start_method="fork")
+        env = ParallelEnv(2, make_env, mp_start_method="fork")
         env.set_seed(7)
         rollout = rollout_values(env.rollout(12, deterministic_policy(), break_when_any_done=False))
         check_env_specs(env)
@@ -141,4 +141,4 @@ def test_parallel_env_is_seeded_by_env_set_seed():
 
     first, second = run(0), run(1)
     assert_same(first, second)
-    assert not torch.equal(first["next", *IMAGE][0], first["next", *IMAGE][1])
+    assert not torch.equal(first[("next", *IMAGE)][0], first[("next", *IMAGE)][1])

@@ -45,16 +45,34 @@ def scene():
 
 
 def fields(model):
-    names = ("geom_rgba", "geom_friction", "geom_size", "geom_pos", "geom_rbound", "geom_aabb", "light_pos",
-             "light_dir", "cam_pos", "cam_quat", "dof_damping", "dof_armature", "actuator_gainprm",
-             "actuator_biasprm", "body_mass", "body_inertia")
+    names = (
+        "geom_rgba",
+        "geom_friction",
+        "geom_size",
+        "geom_pos",
+        "geom_rbound",
+        "geom_aabb",
+        "light_pos",
+        "light_dir",
+        "cam_pos",
+        "cam_quat",
+        "dof_damping",
+        "dof_armature",
+        "actuator_gainprm",
+        "actuator_biasprm",
+        "body_mass",
+        "body_inertia",
+    )
     return {name: getattr(model, name).copy() for name in names}
 
 
 def test_parts_are_found_by_name_in_the_model():
     model, data = scene()
     randomizer = DomainRandomizer(model, data, CONFIG)
-    geom = lambda name: model.geom(name).id  # noqa: E731
+
+    def geom(name):
+        return model.geom(name).id
+
     assert randomizer.table_geoms.tolist() == [geom("table_top")]
     assert sorted(randomizer.robot_geoms.tolist()) == sorted([geom("palm"), geom("finger")])
     assert randomizer.object_bodies.tolist() == [model.body("cube").id]
@@ -76,7 +94,10 @@ def test_every_factor_stays_in_its_range_around_the_nominal_model_and_never_comp
         assert np.all(np.abs(model.geom_rgba[table, :3] - model.mat_rgba[0, :3]) <= CONFIG.table_rgb + 1e-6)
         shade = model.geom_rgba[[palm, finger], :3] - nominal["geom_rgba"][[palm, finger], :3]
         assert np.allclose(shade, shade[0, 0], atol=1e-6) and abs(shade[0, 0]) <= CONFIG.robot_shade + 1e-6
-        assert np.all(np.abs(model.geom_rgba[cube_geoms, :3] - nominal["geom_rgba"][cube_geoms, :3]) <= CONFIG.object_rgb + 1e-6)
+        assert np.all(
+            np.abs(model.geom_rgba[cube_geoms, :3] - nominal["geom_rgba"][cube_geoms, :3])
+            <= CONFIG.object_rgb + 1e-6
+        )
         # light and camera poses
         assert np.all(np.abs(model.light_pos - nominal["light_pos"]) <= CONFIG.light_pos + 1e-9)
         assert np.allclose(np.linalg.norm(model.light_dir, axis=-1), 1)
@@ -105,7 +126,12 @@ def test_every_factor_stays_in_its_range_around_the_nominal_model_and_never_comp
         scales["mass"].append(m)
         scales["size"].append(s)
     # uniform draws cover their ranges (a bug keeping values at nominal or compounding fails here)
-    for name, (low, high) in {"damping": (0.7, 1.3), "gain": (0.8, 1.2), "mass": (0.8, 1.2), "size": (0.9, 1.1)}.items():
+    for name, (low, high) in {
+        "damping": (0.7, 1.3),
+        "gain": (0.8, 1.2),
+        "mass": (0.8, 1.2),
+        "size": (0.9, 1.1),
+    }.items():
         values = np.array(scales[name])
         width = high - low
         assert values.min() < low + 0.05 * width and values.max() > high - 0.05 * width, name
@@ -145,7 +171,9 @@ def test_bad_configs_are_rejected_early():
         '<body name="cube"><freejoint/><geom type="mesh" mesh="m"/></body></worldbody></mujoco>'
     )
     with pytest.raises(ValueError, match="mesh"):
-        DomainRandomizer(mesh, mujoco.MjData(mesh), DomainRandomizationConfig.disabled(object_size=(0.9, 1.1)))
+        DomainRandomizer(
+            mesh, mujoco.MjData(mesh), DomainRandomizationConfig.disabled(object_size=(0.9, 1.1))
+        )
     with pytest.raises(TypeError, match="mujoco.MjModel"):
         DomainRandomization(__import__("gymnasium").make("CartPole-v1"))
 

@@ -45,7 +45,9 @@ def test_period_one_is_the_identity():
     plain.set_seed(0)
     delayed.set_seed(0)
     a, b = plain.rollout(20, break_when_any_done=False), delayed.rollout(20, break_when_any_done=False)
-    assert torch.equal(a["next", *EEF], b["next", *EEF]) and torch.equal(a["next", *IMAGE], b["next", *IMAGE])
+    assert torch.equal(a[("next", *EEF)], b[("next", *EEF)]) and torch.equal(
+        a[("next", *IMAGE)], b[("next", *IMAGE)]
+    )
 
 
 def test_random_phase_is_one_phase_per_episode_and_all_phases_occur():
@@ -78,7 +80,11 @@ def test_each_sub_env_holds_relative_to_its_own_resets():
     outside = TransformedEnv(SerialEnv(2, make), Compose(StepCounter(), FrameDelay(delay)))
     check(outside)
     inside = SerialEnv(
-        2, [lambda h=h: TransformedEnv(ToyEnv(horizon=h), Compose(StepCounter(), FrameDelay(delay))) for h in (5, 7)]
+        2,
+        [
+            lambda h=h: TransformedEnv(ToyEnv(horizon=h), Compose(StepCounter(), FrameDelay(delay)))
+            for h in (5, 7)
+        ],
     )
     check(inside)
 
@@ -87,16 +93,17 @@ def test_later_transforms_see_the_held_raw_value_not_their_own_output():
     delay = FrameDelay({IMAGE: 4, EEF: 4})
     noise = ObservationNoise([EEF], std=0.01, seed=0)
     env = TransformedEnv(
-        ToyEnv(horizon=400, image_size=12), Compose(StepCounter(), delay, noise, RandomCrop([IMAGE], 8, seed=0))
+        ToyEnv(horizon=400, image_size=12),
+        Compose(StepCounter(), delay, noise, RandomCrop([IMAGE], 8, seed=0)),
     )
     rollout = env.rollout(399)["next"]
     t = rollout["step_count"][..., 0]
     # the held copy is the raw observation; crops of it still differ between steps
-    assert torch.equal(rollout["frame_delay", *EEF][..., 1], (4 * (t // 4)).float())
+    assert torch.equal(rollout[("frame_delay", *EEF)][..., 1], (4 * (t // 4)).float())
     assert torch.equal(rollout[IMAGE][..., 0, 0, 2].long(), (4 * (t // 4)) % 256)
     assert (rollout[IMAGE][1:4, 0, 0, 0] != rollout[IMAGE][:3, 0, 0, 0]).any()
     # noise is fresh on every step and does not accumulate while a value is held
-    residual = rollout[EEF] - rollout["frame_delay", *EEF]
+    residual = rollout[EEF] - rollout[("frame_delay", *EEF)]
     for position in range(4):
         std = residual[t % 4 == position].std().item()
         assert abs(std - 0.01) < 0.0015, (position, std)
@@ -108,6 +115,6 @@ def test_invalid_periods_and_replay_buffer_use_are_rejected():
     with pytest.raises(ValueError, match="empty"):
         FrameDelay({})
     with pytest.raises(KeyError, match="wrist"):
-        TransformedEnv(ToyEnv(), FrameDelay({("observation", "wrist"): 2})).observation_spec
+        _ = TransformedEnv(ToyEnv(), FrameDelay({("observation", "wrist"): 2})).observation_spec
     with pytest.raises(RuntimeError, match="replay buffer"):
         FrameDelay({EEF: 2})(ToyEnv().reset())

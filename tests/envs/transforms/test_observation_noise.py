@@ -29,7 +29,9 @@ def check_uniform_integers(noise: torch.Tensor, k: int) -> None:
 
 def test_env_noise_on_proprioception_and_pixels_including_the_reset_observation():
     base = ToyEnv(horizon=1000, image_size=12)
-    env = TransformedEnv(ToyEnv(horizon=1000, image_size=12), ObservationNoise([EEF], 0.01, [IMAGE], 5, seed=0))
+    env = TransformedEnv(
+        ToyEnv(horizon=1000, image_size=12), ObservationNoise([EEF], 0.01, [IMAGE], 5, seed=0)
+    )
     base.set_seed(3)
     env.set_seed(3)
     clean, noisy = base.rollout(300), env.rollout(300)
@@ -37,7 +39,7 @@ def test_env_noise_on_proprioception_and_pixels_including_the_reset_observation(
     pixel_noise = noisy[IMAGE].long() - clean[IMAGE].long()
     unclipped = (clean[IMAGE] >= 5) & (clean[IMAGE] <= 250)
     check_uniform_integers(pixel_noise[unclipped], 5)
-    check_gaussian(noisy["next", *EEF] - clean["next", *EEF], 0.01)
+    check_gaussian(noisy[("next", *EEF)] - clean[("next", *EEF)], 0.01)
     assert (noisy[EEF][0] != clean[EEF][0]).all()  # reset observation
     assert noisy[IMAGE].dtype == torch.uint8
     check_env_specs(env)
@@ -69,7 +71,7 @@ def test_sub_envs_get_different_noise():
     env = TransformedEnv(SerialEnv(2, lambda: ToyEnv(horizon=4)), ObservationNoise([EEF], 0.01))
     env.set_seed(0)
     rollout = env.rollout(12, break_when_any_done=False)
-    residual = rollout["next", *EEF] - rollout["next", *EEF].round()
+    residual = rollout[("next", *EEF)] - rollout[("next", *EEF)].round()
     assert not torch.allclose(residual[0], residual[1])
     check_env_specs(env)
 
@@ -78,7 +80,7 @@ def test_bad_keys_and_dtypes_are_rejected():
     with pytest.raises(ValueError, match="at least one"):
         ObservationNoise()
     with pytest.raises(KeyError, match="joint_pos"):
-        TransformedEnv(ToyEnv(), ObservationNoise([("observation", "joint_pos")])).observation_spec
+        _ = TransformedEnv(ToyEnv(), ObservationNoise([("observation", "joint_pos")])).observation_spec
     with pytest.raises(TypeError, match="uint8"):
         ObservationNoise(pixel_keys=[EEF])(TensorDict({EEF: torch.zeros(3)}, []))
     with pytest.raises(TypeError, match="floating"):

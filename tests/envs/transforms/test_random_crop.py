@@ -42,7 +42,7 @@ def test_crop_images_cuts_each_image_at_its_own_offset_in_both_layouts():
 def test_env_crops_are_in_bounds_exact_and_uniform_per_step():
     env = TransformedEnv(ToyEnv(horizon=1000, image_size=12), RandomCrop([IMAGE], size=8))
     rollout = env.rollout(999)
-    images = torch.cat([rollout[IMAGE][:1], rollout["next", *IMAGE]])
+    images = torch.cat([rollout[IMAGE][:1], rollout[("next", *IMAGE)]])
     assert images.shape == (1000, 8, 8, 3)
     assert_exact_crops(images, 8)
     top, left = offsets(images)
@@ -62,10 +62,10 @@ def test_evaluation_crops_are_the_centre_crop_and_random_crops_come_back():
     rollout = env.rollout(20)
     full = ToyEnv(image_size=12).reset()[IMAGE]
     centre = full[2:10, 3:9]
-    for images in (rollout[IMAGE], rollout["next", *IMAGE]):
+    for images in (rollout[IMAGE], rollout[("next", *IMAGE)]):
         assert torch.equal(images[..., :2], centre[..., :2].expand(20, 8, 6, 2))
     crop.random = True
-    top, _ = offsets(env.rollout(40)["next", *IMAGE])
+    top, _ = offsets(env.rollout(40)[("next", *IMAGE)])
     assert len(top.unique()) > 1
 
 
@@ -86,7 +86,7 @@ def test_channels_first_images():
     env = TransformedEnv(ToyEnv(image_size=12), Compose(to_chw, RandomCrop([IMAGE], 8, channels_last=False)))
     assert env.observation_spec[IMAGE].shape == (3, 8, 8)
     check_env_specs(env)
-    images = env.rollout(30)["next", *IMAGE]
+    images = env.rollout(30)[("next", *IMAGE)]
     assert_exact_crops(images.movedim(-3, -1), 8)
     assert len(offsets(images.movedim(-3, -1))[0].unique()) > 1
 
@@ -102,10 +102,10 @@ def test_out_keys_keep_the_full_image():
 def test_sub_envs_of_a_batched_env_get_independent_crops():
     env = TransformedEnv(SerialEnv(3, lambda: ToyEnv(horizon=7, image_size=12)), RandomCrop([IMAGE], size=8))
     rollout = env.rollout(60, break_when_any_done=False)
-    top, left = offsets(rollout["next", *IMAGE])
-    assert rollout["next", *IMAGE].shape == (3, 60, 8, 8, 3)
+    top, _ = offsets(rollout[("next", *IMAGE)])
+    assert rollout[("next", *IMAGE)].shape == (3, 60, 8, 8, 3)
     assert not torch.equal(top[0], top[1]) and not torch.equal(top[1], top[2])
-    assert_exact_crops(rollout["next", *IMAGE], 8)
+    assert_exact_crops(rollout[("next", *IMAGE)], 8)
     check_env_specs(env)
 
 
@@ -144,9 +144,11 @@ def test_as_a_replay_buffer_transform_sampled_sequences_are_cropped():
 def test_crop_larger_than_the_image_is_rejected_with_the_key():
     env = TransformedEnv(ToyEnv(image_size=12), RandomCrop([IMAGE], size=13))
     with pytest.raises(ValueError, match="agentview"):
-        env.observation_spec
+        _ = env.observation_spec
     with pytest.raises(KeyError, match="wrist"):
-        TransformedEnv(ToyEnv(), RandomCrop([("observation", "images", "wrist")], size=8)).observation_spec
+        _ = TransformedEnv(
+            ToyEnv(), RandomCrop([("observation", "images", "wrist")], size=8)
+        ).observation_spec
 
 
 class DotPolicy(torch.nn.Module):
@@ -193,7 +195,9 @@ def test_policy_trained_on_random_crops_is_evaluated_correctly_on_centre_crops()
     actor = TensorDictModule(policy, in_keys=[WRIST], out_keys=["action"])
 
     def evaluation_error(random: bool) -> float:
-        env = TransformedEnv(ToyEnv(horizon=1, image_size=32, action_dim=2), RandomCrop([WRIST], size, random=random))
+        env = TransformedEnv(
+            ToyEnv(horizon=1, image_size=32, action_dim=2), RandomCrop([WRIST], size, random=random)
+        )
         env.set_seed(1)
         rollout = env.rollout(300, actor, break_when_any_done=False)
         assert rollout[WRIST].shape == (300, size, size, 3)

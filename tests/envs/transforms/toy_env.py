@@ -23,7 +23,9 @@ from torchrl.envs import EnvBase
 
 
 class ToyEnv(EnvBase):
-    def __init__(self, horizon: int = 10, image_size: int = 12, action_dim: int = 7, dot_margin: int = 4) -> None:
+    def __init__(
+        self, horizon: int = 10, image_size: int = 12, action_dim: int = 7, dot_margin: int = 4
+    ) -> None:
         super().__init__(batch_size=torch.Size([]))
         self.horizon = horizon
         self.image_size = image_size

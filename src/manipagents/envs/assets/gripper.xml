@@ -10,7 +10,7 @@
     <default class="finger">
       <geom type="box" friction="1.5 0.05 0.0002" condim="4" rgba="0.2 0.2 0.2 1"
             contype="2" conaffinity="1" solref="0.01 1" solimp="0.95 0.99 0.001"/>
-      <joint type="slide" axis="0 1 0" damping="5" armature="0.01"/>
+      <joint type="slide" axis="0 1 0" damping="150" armature="0.01"/>
     </default>
   </default>
   <worldbody>

@@ -24,7 +24,8 @@ __all__ = ["ScriptedOperator"]
 
 Obs = Mapping[str, np.ndarray]
 _MIN_GRASP_WIDTH = 0.008  # finger opening below which nothing is between the fingers
-_PHASE_TIMEOUT = 80
+_STALL_STEPS = 30  # steps without getting _PROGRESS closer to the target
+_PROGRESS = 0.002
 _DESCEND_XY_TOLERANCE = 0.008
 _ROT_GAIN = 0.5
 _MIN_SLOWDOWN = 0.6
@@ -71,7 +72,8 @@ class ScriptedOperator:
         carry = self.script.toss() if p.toss else self.script.carry()
         self._phases: list[Phase] = [
             Phase("approach", self._approach_target, gripper=-1.0, tolerance=0.012, holding=False),
-            Phase("descend", self._grasp_target, gripper=-1.0, tolerance=0.006, holding=False),
+            Phase("descend", self._grasp_target, gripper=-1.0, tolerance=0.006, holding=False,
+                  align_xy=_DESCEND_XY_TOLERANCE),
             Phase("close", self._grasp_target, gripper=1.0, tolerance=1.0, hold=p.settle, holding=False),
             *carry,
         ]
@@ -80,7 +82,8 @@ class ScriptedOperator:
     def _enter(self, index: int) -> None:
         p = self.profile
         self._phase_index = index
-        self._phase_steps = 0
+        self._best_distance = np.inf
+        self._stalled = 0
         self._hold_left = None
         chance = p.hesitation + p.hesitation_growth * self.failures
         self._pause_left = int(self.rng.integers(p.pause[0], p.pause[1] + 1)) if self.rng.random() < chance else 0
@@ -95,24 +98,18 @@ class ScriptedOperator:
 
     # ------------------------------------------------------------------ targets
     def _approach_target(self, obs: Obs) -> np.ndarray:
-        pos, yaw = self.script.grasp(obs)
+        grasp = self.script.grasp(obs)
         # the grasp yaw closest to the one chosen so far (the hand's at the start), so the
         # choice among symmetric grasps does not flip while the hand turns
-        self._grasp_yaw = self._nearest_yaw(yaw, self._yaw if self._grasp_yaw is None else self._grasp_yaw)
-        return pos + self._aim + np.array([0.0, 0.0, self.profile.approach_height])
+        reference = self._yaw if self._grasp_yaw is None else self._grasp_yaw
+        if grasp.period is None:
+            self._grasp_yaw = reference
+        else:
+            self._grasp_yaw = grasp.yaw + grasp.period * np.round((reference - grasp.yaw) / grasp.period)
+        return grasp.pos + self._aim + np.array([0.0, 0.0, self.profile.approach_height])
 
     def _grasp_target(self, obs: Obs) -> np.ndarray:
-        target = self.script.grasp(obs)[0] + self._aim
-        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
-        if np.linalg.norm(target[:2] - eef[:2]) > _DESCEND_XY_TOLERANCE:
-            target[2] = max(target[2], eef[2])  # line up above the object before going down
-        return target
-
-    def _nearest_yaw(self, yaw: float, reference: float) -> float:
-        period = self.script.grasp_period
-        if period is None:
-            return reference
-        return yaw + period * np.round((reference - yaw) / period)
+        return self.script.grasp(obs).pos + self._aim
 
     # ------------------------------------------------------------------ acting
     def act(self, obs: Obs) -> np.ndarray:
@@ -124,10 +121,16 @@ class ScriptedOperator:
         if self._pause_left > 0:
             self._pause_left -= 1
             return self._action(obs, None, self._last_gripper(phase))
-        target = phase.target(obs)
-        self._check(obs, phase, target)
+        goal = phase.target(obs)
+        self._check(obs, phase, goal)
         if self._phases[self._phase_index] is not phase or self.done:
             return self._action(obs, None, self._last_gripper(phase))
+        if phase.yaw is not None:
+            self._grasp_yaw = phase.yaw(obs)
+        target = goal.copy()
+        eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        if phase.align_xy is not None and np.linalg.norm(goal[:2] - eef[:2]) > phase.align_xy:
+            target[2] = max(target[2], eef[2])  # line up before going down
         return self._action(obs, target, phase.gripper, fast=phase.fast)
 
     def _last_gripper(self, phase: Phase) -> float:
@@ -135,17 +138,21 @@ class ScriptedOperator:
 
     def _check(self, obs: Obs, phase: Phase, target: np.ndarray) -> None:
         """Advance the phase machine: reached, held long enough, dropped, stuck."""
-        self._phase_steps += 1
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if phase.holding and self._held_offset is not None:
             moved = np.linalg.norm(self.script.object_pos(obs) - eef - self._held_offset)
             if moved > self.script.hold_tolerance:
                 self._fail(obs)
                 return
-        if self._phase_steps > _PHASE_TIMEOUT:
-            self._fail(obs)
+        distance = float(np.linalg.norm(target - eef))
+        if distance < self._best_distance - _PROGRESS:
+            self._best_distance, self._stalled = distance, 0
+        else:
+            self._stalled += 1
+        if self._stalled > _STALL_STEPS:
+            self._fail(obs)  # no progress for a while: stuck
             return
-        reached = np.linalg.norm(target - eef) < phase.tolerance
+        reached = distance < phase.tolerance
         if phase.name == "approach":
             turn = (self._grasp_yaw - self._yaw + np.pi) % (2 * np.pi) - np.pi
             reached = reached and abs(turn) < 0.08

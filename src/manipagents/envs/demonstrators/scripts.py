@@ -18,7 +18,7 @@ import numpy as np
 from manipagents.envs.geometry import quat_to_mat, yaw_of
 from manipagents.envs.tasks import Lift, NutAssemblySquare, PickPlaceCan, Stack
 
-__all__ = ["Phase", "TaskScript", "LiftScript", "CanScript", "SquareScript", "StackScript", "SCRIPTS"]
+__all__ = ["Grasp", "Phase", "TaskScript", "LiftScript", "CanScript", "SquareScript", "StackScript", "SCRIPTS"]
 
 Obs = Mapping[str, np.ndarray]
 TABLE = Lift.table_height
@@ -29,6 +29,16 @@ def _wxyz(q_xyzw: np.ndarray) -> np.ndarray:
 
 
 @dataclass(frozen=True)
+class Grasp:
+    """Where to pinch: end-effector position, hand yaw, and the yaw symmetry of the grasp
+    (``period``: yaw + k * period grasps equally well; ``None``: any yaw does)."""
+
+    pos: np.ndarray
+    yaw: float
+    period: float | None = np.pi / 2
+
+
+@dataclass(frozen=True)
 class Phase:
     """One motion of a carry sequence.
 
@@ -36,7 +46,9 @@ class Phase:
     within ``tolerance`` (then ``hold`` more steps are spent there). ``gripper`` is the
     gripper command during the phase (-1 open, +1 closed). ``holding`` says whether the
     object must stay in the hand (a drop ends the attempt). ``fast`` phases move at the
-    largest action (the throw of a toss).
+    largest action (the throw of a toss). With ``align_xy``, the gripper does not go down
+    while it is farther than that from the target horizontally. ``yaw(obs)``, if given,
+    is the hand yaw to turn to (otherwise the grasp yaw is kept).
     """
 
     name: str
@@ -46,20 +58,21 @@ class Phase:
     hold: int = 0
     holding: bool = True
     fast: bool = False
+    align_xy: float | None = None
+    yaw: Callable[[Obs], float] | None = None
 
 
 class TaskScript:
     """How to grasp and place one task's object (subclasses fill in the geometry)."""
 
-    grasp_period: float | None = np.pi / 2  # grasp yaw symmetry; None keeps the hand's yaw
     hold_tolerance = 0.03  # object displacement in the hand that counts as a drop
 
     def object_pos(self, obs: Obs) -> np.ndarray:
         """Position of the manipulated object."""
         return np.asarray(obs["object"][:3], dtype=np.float64)
 
-    def grasp(self, obs: Obs) -> tuple[np.ndarray, float]:
-        """Pinch point (end-effector target) and hand yaw for grasping."""
+    def grasp(self, obs: Obs) -> Grasp:
+        """Pinch point (end-effector target), hand yaw and symmetry for grasping."""
         raise NotImplementedError
 
     def carry(self) -> list[Phase]:
@@ -97,8 +110,8 @@ class TaskScript:
 class LiftScript(TaskScript):
     """Pinch the cube at its centre, aligned with its faces, and raise it 10 cm."""
 
-    def grasp(self, obs: Obs) -> tuple[np.ndarray, float]:
-        return self.object_pos(obs), yaw_of(_wxyz(obs["object"][3:7]))
+    def grasp(self, obs: Obs) -> Grasp:
+        return Grasp(self.object_pos(obs), yaw_of(_wxyz(obs["object"][3:7])))
 
     def carry(self) -> list[Phase]:
         height = TABLE + Lift.cube_half_size + 0.1
@@ -114,13 +127,20 @@ class LiftScript(TaskScript):
 
 
 class CanScript(TaskScript):
-    """Grasp the can's upper half from above, carry it over the target bin, drop it in."""
+    """Grasp the can's upper half from above, carry it over the target bin, drop it in.
 
-    grasp_period = None
+    A can knocked over is pinched across its middle, the fingers closing perpendicular to
+    its axis.
+    """
+
     carry_height = TABLE + PickPlaceCan.can_half_height + 0.11
 
-    def grasp(self, obs: Obs) -> tuple[np.ndarray, float]:
-        return self.object_pos(obs) + np.array([0.0, 0.0, 0.03]), 0.0
+    def grasp(self, obs: Obs) -> Grasp:
+        pos = self.object_pos(obs)
+        axis = quat_to_mat(_wxyz(obs["object"][3:7]))[:, 2]
+        if abs(axis[2]) > 0.7:
+            return Grasp(pos + np.array([0.0, 0.0, 0.03]), 0.0, None)
+        return Grasp(pos, float(np.arctan2(axis[1], axis[0])), np.pi)
 
     def carry(self) -> list[Phase]:
         tx, ty = PickPlaceCan.target_center
@@ -134,7 +154,7 @@ class CanScript(TaskScript):
         return [
             Phase("lift", lift, tolerance=0.015),
             Phase("move", lambda o: self._move_object(o, above), tolerance=0.01),
-            Phase("lower", lambda o: self._move_object(o, inside), tolerance=0.008),
+            Phase("lower", lambda o: self._move_object(o, inside), tolerance=0.008, align_xy=0.01),
             Phase("release", lambda o: self._move_object(o, inside), gripper=-1.0, tolerance=1.0,
                   hold=4, holding=False),
             Phase("retreat", self._up(self.carry_height + 0.05), gripper=-1.0, holding=False),
@@ -150,16 +170,15 @@ class CanScript(TaskScript):
 class SquareScript(TaskScript):
     """Pinch the nut's handle across its width, bring the ring over the peg, lower it on."""
 
-    grasp_period = np.pi
     hold_tolerance = 0.04
     carry_height = TABLE + NutAssemblySquare.peg_height + 0.035
 
-    def grasp(self, obs: Obs) -> tuple[np.ndarray, float]:
+    def grasp(self, obs: Obs) -> Grasp:
         quat = _wxyz(obs["object"][3:7])
         handle = self.object_pos(obs) + quat_to_mat(quat) @ np.array(
             [NutAssemblySquare.handle_offset, 0.0, 0.0]
         )
-        return handle + np.array([0.0, 0.0, 0.01]), yaw_of(quat)
+        return Grasp(handle + np.array([0.0, 0.0, 0.01]), yaw_of(quat), np.pi)
 
     def carry(self) -> list[Phase]:
         px, py = NutAssemblySquare.peg_position
@@ -170,10 +189,16 @@ class SquareScript(TaskScript):
             nut = self.object_pos(obs)
             return self._move_object(obs, np.array([nut[0], nut[1], self.carry_height]))
 
+        def square_to_peg(obs: Obs) -> float:
+            """Hand yaw that turns the nut's square hole parallel to the peg's faces."""
+            misalignment = (yaw_of(_wxyz(obs["object"][3:7])) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+            return yaw_of(_wxyz(obs["robot0_eef_quat"])) - misalignment
+
         return [
             Phase("lift", lift, tolerance=0.015),
-            Phase("move", lambda o: self._move_object(o, above), tolerance=0.004),
-            Phase("lower", lambda o: self._move_object(o, down), tolerance=0.01),
+            Phase("move", lambda o: self._move_object(o, above), tolerance=0.004, yaw=square_to_peg),
+            Phase("lower", lambda o: self._move_object(o, down), tolerance=0.01, align_xy=0.003,
+                  yaw=square_to_peg),
             Phase("release", lambda o: self._move_object(o, down), gripper=-1.0, tolerance=1.0,
                   hold=4, holding=False),
             Phase("retreat", self._up(self.carry_height), gripper=-1.0, holding=False),
@@ -191,8 +216,8 @@ class SquareScript(TaskScript):
 class StackScript(TaskScript):
     """Pinch cube A, lift it over cube B, set it down on B's top face and let go."""
 
-    def grasp(self, obs: Obs) -> tuple[np.ndarray, float]:
-        return self.object_pos(obs), yaw_of(_wxyz(obs["object"][3:7]))
+    def grasp(self, obs: Obs) -> Grasp:
+        return Grasp(self.object_pos(obs), yaw_of(_wxyz(obs["object"][3:7])))
 
     @staticmethod
     def _cube_b(obs: Obs) -> np.ndarray:
@@ -217,7 +242,7 @@ class StackScript(TaskScript):
         return [
             Phase("lift", lift, tolerance=0.015),
             Phase("move", over(carry_z), tolerance=0.005),
-            Phase("lower", over(place_z), tolerance=0.006),
+            Phase("lower", over(place_z), tolerance=0.006, align_xy=0.005),
             Phase("release", over(place_z), gripper=-1.0, tolerance=1.0, hold=4, holding=False),
             Phase("retreat", self._up(carry_z + 0.05), gripper=-1.0, holding=False),
         ]

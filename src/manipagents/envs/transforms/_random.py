@@ -136,7 +136,9 @@ class RandomTransform(Transform):
         states[mask] = self._draw_seeds(int(mask.sum()), states.device)
         return states
 
-    def _reset_uniform(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase, n: int) -> torch.Tensor:
+    def _reset_uniform(
+        self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase, n: int
+    ) -> torch.Tensor:
         """``float64 [*batch, n]`` uniforms for the sub-envs being reset (zeros elsewhere).
 
         Only the sub-environments flagged by ``"_reset"`` consume the seed source;
@@ -176,6 +178,4 @@ def reset_mask(tensordict: TensorDictBase, batch_size: torch.Size) -> torch.Tens
 
 def int_spec(observation_spec: Composite, size: int) -> Unbounded:
     """``int64`` spec of shape ``[*batch, size]`` on the spec's device."""
-    return Unbounded(
-        shape=(*observation_spec.shape, size), dtype=torch.int64, device=observation_spec.device
-    )
+    return Unbounded(shape=(*observation_spec.shape, size), dtype=torch.int64, device=observation_spec.device)

@@ -76,7 +76,9 @@ class ActionDropping(RandomTransform):
         action = tensordict.get(self.action_key)
         u, _ = uniform(tensordict.get(self.rng_key), 1)
         dropped = (u < self.p) & ~tensordict.get(self.first_step_key)
-        executed = torch.where(expand_as_right(dropped[..., 0], action), tensordict.get(self.executed_key), action)
+        executed = torch.where(
+            expand_as_right(dropped[..., 0], action), tensordict.get(self.executed_key), action
+        )
         tensordict.set(self.action_key, executed)
         tensordict.set(self.executed_key, executed)
         tensordict.set(self.dropped_key, dropped)
@@ -106,7 +108,9 @@ class ActionDropping(RandomTransform):
         )
 
     def _state_specs(self, observation_spec: Composite) -> dict:
-        flag = Categorical(2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device)
+        flag = Categorical(
+            2, shape=(*observation_spec.shape, 1), dtype=torch.bool, device=observation_spec.device
+        )
         return {
             **super()._state_specs(observation_spec),
             self.executed_key: self.parent.full_action_spec[self.action_key].clone(),
@@ -115,4 +119,6 @@ class ActionDropping(RandomTransform):
         }
 
     def __repr__(self) -> str:
-        return f"ActionDropping(p={self.p}, action_key={self.action_key!r}, executed_key={self.executed_key!r})"
+        return (
+            f"ActionDropping(p={self.p}, action_key={self.action_key!r}, executed_key={self.executed_key!r})"
+        )

@@ -23,7 +23,6 @@ randomised:
 
 from __future__ import annotations
 
-import dataclasses
 import re
 from dataclasses import dataclass
 
@@ -96,7 +95,9 @@ class DomainRandomizationConfig:
         for name in _SCALES:
             value = getattr(self, name)
             if value is not None and not (len(value) == 2 and 0 < value[0] <= value[1]):
-                raise ValueError(f"DomainRandomizationConfig.{name} must be (low, high) with 0 < low <= high, got {value}.")
+                raise ValueError(
+                    f"DomainRandomizationConfig.{name} must be (low, high) with 0 < low <= high, got {value}."
+                )
 
     @classmethod
     def disabled(cls, **overrides) -> DomainRandomizationConfig:
@@ -138,7 +139,11 @@ class DomainRandomizer:
     """
 
     def __init__(
-        self, model: mujoco.MjModel, data: mujoco.MjData, config: DomainRandomizationConfig, seed: int | None = None
+        self,
+        model: mujoco.MjModel,
+        data: mujoco.MjData,
+        config: DomainRandomizationConfig,
+        seed: int | None = None,
     ) -> None:
         self.model, self.data, self.config = model, data, config
         self.seed(seed)
@@ -146,9 +151,22 @@ class DomainRandomizer:
         self._nominal = {
             name: getattr(model, name).copy()
             for name in (
-                "geom_rgba", "geom_friction", "geom_size", "geom_pos", "geom_rbound", "geom_aabb",
-                "light_pos", "light_dir", "cam_pos", "cam_quat", "dof_damping", "dof_armature",
-                "actuator_gainprm", "actuator_biasprm", "body_mass", "body_inertia",
+                "geom_rgba",
+                "geom_friction",
+                "geom_size",
+                "geom_pos",
+                "geom_rbound",
+                "geom_aabb",
+                "light_pos",
+                "light_dir",
+                "cam_pos",
+                "cam_quat",
+                "dof_damping",
+                "dof_armature",
+                "actuator_gainprm",
+                "actuator_biasprm",
+                "body_mass",
+                "body_inertia",
             )
         }
         # rendered colour: a geom's material wins while the geom keeps MuJoCo's default rgba
@@ -169,20 +187,28 @@ class DomainRandomizer:
 
         in_robot = np.zeros(model.nbody, dtype=bool)
         for body in range(1, model.nbody):  # parents come before their children
-            in_robot[body] = bool(re.search(config.robot_bodies, body_names[body])) or in_robot[model.body_parentid[body]]
+            in_robot[body] = (
+                bool(re.search(config.robot_bodies, body_names[body])) or in_robot[model.body_parentid[body]]
+            )
         free = model.jnt_type == mujoco.mjtJoint.mjJNT_FREE
         if config.object_bodies is None:
-            objects = sorted({int(b) for b in model.jnt_bodyid[free]} - set(np.flatnonzero(in_robot).tolist()))
+            objects = sorted(
+                {int(b) for b in model.jnt_bodyid[free]} - set(np.flatnonzero(in_robot).tolist())
+            )
         else:
             objects = [b for b in range(1, model.nbody) if re.search(config.object_bodies, body_names[b])]
 
-        self.table_geoms = np.array([g for g, n in enumerate(geom_names) if re.search(config.table_geoms, n)], dtype=int)
+        self.table_geoms = np.array(
+            [g for g, n in enumerate(geom_names) if re.search(config.table_geoms, n)], dtype=int
+        )
         self.robot_geoms = np.flatnonzero(in_robot[model.geom_bodyid])
         self.object_bodies = np.array(objects, dtype=int)
         self.object_geoms = [np.flatnonzero(model.geom_bodyid == b) for b in self.object_bodies]
         robot_joint = in_robot[model.jnt_bodyid] & ~free
         self.robot_dofs = np.flatnonzero(robot_joint[model.dof_jntid])
-        self.cameras = np.array([c for c, n in enumerate(camera_names) if re.search(config.cameras, n)], dtype=int)
+        self.cameras = np.array(
+            [c for c, n in enumerate(camera_names) if re.search(config.cameras, n)], dtype=int
+        )
 
         wanted = {
             "table_geoms": (config.table_rgb, self.table_geoms),
@@ -204,14 +230,21 @@ class DomainRandomizer:
                     )
 
     def restore(self) -> None:
-        """Put every randomised field back to its nominal value."""
-        for name, value in self._nominal.items():
-            getattr(self.model, name)[:] = value
+        """Put every randomised field back to its nominal value (overwrites ``data``, like a reset)."""
+        self._write_nominal()
         mujoco.mj_setConst(self.model, self.data)
 
+    def _write_nominal(self) -> None:
+        for name, value in self._nominal.items():
+            getattr(self.model, name)[:] = value
+
     def randomize(self) -> dict[str, np.ndarray]:
-        """Restore the nominal model, apply one sample and return the sampled factors."""
-        self.restore()
+        """Apply a fresh sample to the nominal model and return the sampled factors.
+
+        Call it before resetting the env: recomputing the model's derived constants
+        (``mujoco.mj_setConst``) overwrites ``data``.
+        """
+        self._write_nominal()
         model, config, nominal, rng = self.model, self.config, self._nominal, self._rng
         sample: dict[str, np.ndarray] = {}
 
@@ -224,10 +257,14 @@ class DomainRandomizer:
         colour = self._nominal_colour
         if config.table_rgb is not None:
             sample["table_rgb"] = jitter(config.table_rgb, 3)
-            model.geom_rgba[self.table_geoms, :3] = np.clip(colour[self.table_geoms, :3] + sample["table_rgb"], 0, 1)
+            model.geom_rgba[self.table_geoms, :3] = np.clip(
+                colour[self.table_geoms, :3] + sample["table_rgb"], 0, 1
+            )
         if config.robot_shade is not None:
             sample["robot_shade"] = jitter(config.robot_shade, 1)
-            model.geom_rgba[self.robot_geoms, :3] = np.clip(colour[self.robot_geoms, :3] + sample["robot_shade"], 0, 1)
+            model.geom_rgba[self.robot_geoms, :3] = np.clip(
+                colour[self.robot_geoms, :3] + sample["robot_shade"], 0, 1
+            )
         if config.object_rgb is not None:
             sample["object_rgb"] = jitter(config.object_rgb, (len(self.object_bodies), 3))
             for geoms, offset in zip(self.object_geoms, sample["object_rgb"]):
@@ -259,17 +296,18 @@ class DomainRandomizer:
             model.dof_damping[self.robot_dofs] = nominal["dof_damping"][self.robot_dofs] * sample["damping"]
         if config.armature is not None:
             sample["armature"] = scale(config.armature, len(self.robot_dofs))
-            model.dof_armature[self.robot_dofs] = nominal["dof_armature"][self.robot_dofs] * sample["armature"]
+            model.dof_armature[self.robot_dofs] = (
+                nominal["dof_armature"][self.robot_dofs] * sample["armature"]
+            )
         if config.actuator_gain is not None:
             sample["actuator_gain"] = gain = scale(config.actuator_gain, model.nu)
             model.actuator_gainprm[:, 0] = nominal["actuator_gainprm"][:, 0] * gain
             model.actuator_biasprm[:, 1:3] = nominal["actuator_biasprm"][:, 1:3] * gain[:, None]
-        mass = scale(config.object_mass, len(self.object_bodies)) if config.object_mass else np.ones(len(self.object_bodies))
-        size = scale(config.object_size, len(self.object_bodies)) if config.object_size else np.ones(len(self.object_bodies))
+        mass = size = np.ones(len(self.object_bodies))
         if config.object_mass is not None:
-            sample["object_mass"] = mass
+            sample["object_mass"] = mass = scale(config.object_mass, len(self.object_bodies))
         if config.object_size is not None:
-            sample["object_size"] = size
+            sample["object_size"] = size = scale(config.object_size, len(self.object_bodies))
         for body, geoms, m, s in zip(self.object_bodies, self.object_geoms, mass, size):
             model.body_mass[body] = nominal["body_mass"][body] * m
             model.body_inertia[body] = nominal["body_inertia"][body] * m * s**2
@@ -303,8 +341,8 @@ class DomainRandomization(gym.Wrapper):
         model, data = getattr(base, "model", None), getattr(base, "data", None)
         if not isinstance(model, mujoco.MjModel) or not isinstance(data, mujoco.MjData):
             raise TypeError(
-                f"DomainRandomization needs an env whose unwrapped object exposes `model` (mujoco.MjModel) and "
-                f"`data` (mujoco.MjData); {type(base).__name__} does not."
+                "DomainRandomization needs an env whose unwrapped object exposes `model` (mujoco.MjModel) "
+                f"and `data` (mujoco.MjData); {type(base).__name__} does not."
             )
         self.randomizer = DomainRandomizer(model, data, config or DomainRandomizationConfig())
 

@@ -109,7 +109,10 @@ class FrameDelay(RandomTransform):
         )
 
     def _state_specs(self, observation_spec: Composite) -> dict:
-        specs = {**super()._state_specs(observation_spec), self.countdown_key: int_spec(observation_spec, len(self.periods))}
+        specs = {
+            **super()._state_specs(observation_spec),
+            self.countdown_key: int_spec(observation_spec, len(self.periods)),
+        }
         for key in self.in_keys:
             if key not in observation_spec.keys(True, True):
                 raise KeyError(

@@ -63,7 +63,9 @@ class ObservationNoise(RandomTransform):
         if len(set(keys)) != len(keys):
             raise ValueError(f"ObservationNoise: a key appears twice in {keys}.")
         if std < 0 or pixel_noise < 0:
-            raise ValueError(f"ObservationNoise: std and pixel_noise must be >= 0, got {std} and {pixel_noise}.")
+            raise ValueError(
+                f"ObservationNoise: std and pixel_noise must be >= 0, got {std} and {pixel_noise}."
+            )
         super().__init__(in_keys=keys, out_keys=keys, state_key=state_key, seed=seed)
         self.std = float(std)
         self.pixel_noise = int(pixel_noise)
@@ -77,7 +79,9 @@ class ObservationNoise(RandomTransform):
             offsets = (u * (2 * k + 1)).long() - k
             return (value.long() + offsets).clamp_(0, 255).to(torch.uint8)
         if not value.is_floating_point():
-            raise TypeError(f"ObservationNoise: Gaussian key {key!r} must be floating point, got {value.dtype}.")
+            raise TypeError(
+                f"ObservationNoise: Gaussian key {key!r} must be floating point, got {value.dtype}."
+            )
         radius = torch.sqrt(-2.0 * torch.log1p(-u[0]))
         normal = radius * torch.cos(2.0 * math.pi * u[1])
         return value + (self.std * normal).to(value.dtype)

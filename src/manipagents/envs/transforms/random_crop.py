@@ -15,7 +15,11 @@ __all__ = ["RandomCrop", "crop_images"]
 
 
 def crop_images(
-    images: torch.Tensor, top: torch.Tensor, left: torch.Tensor, size: tuple[int, int], channels_last: bool = True
+    images: torch.Tensor,
+    top: torch.Tensor,
+    left: torch.Tensor,
+    size: tuple[int, int],
+    channels_last: bool = True,
 ) -> torch.Tensor:
     """Crop every image of a batch at its own offset.
 
@@ -104,17 +108,23 @@ class RandomCrop(RandomTransform):
         self.random = random
         self.channels_last = channels_last
 
-    def _image_hw(self, shape: torch.Size) -> tuple[int, int]:
-        return (shape[-3], shape[-2]) if self.channels_last else (shape[-2], shape[-1])
+    def _image_hw(self, shape: torch.Size, key: NestedKey) -> tuple[int, int]:
+        """``(H, W)`` of images of ``shape``, checked against the crop size."""
+        if len(shape) < 3:
+            raise ValueError(
+                f"RandomCrop: {key!r} has shape {tuple(shape)}, expected [..., H, W, C] or [..., C, H, W]."
+            )
+        height, width = (shape[-3], shape[-2]) if self.channels_last else (shape[-2], shape[-1])
+        if self.size[0] > height or self.size[1] > width:
+            raise ValueError(
+                f"RandomCrop: crop {self.size} is larger than the {(height, width)} images of {key!r}."
+            )
+        return height, width
 
     def _crop(self, images: torch.Tensor, key: NestedKey, u: torch.Tensor | None) -> torch.Tensor:
         """Crop ``images``; ``u`` holds two uniforms per image (``None``: centre crop)."""
-        if images.ndim < 3:
-            raise ValueError(f"RandomCrop: {key!r} has shape {tuple(images.shape)}, expected [..., H, W, C].")
-        height, width = self._image_hw(images.shape)
+        height, width = self._image_hw(images.shape, key)
         h, w = self.size
-        if h > height or w > width:
-            raise ValueError(f"RandomCrop: crop {self.size} is larger than the {(height, width)} images of {key!r}.")
         if u is None:
             top = torch.tensor((height - h) // 2, device=images.device)
             left = torch.tensor((width - w) // 2, device=images.device)
@@ -124,7 +134,7 @@ class RandomCrop(RandomTransform):
         return crop_images(images, top, left, self.size, self.channels_last)
 
     def _crop_all(self, tensordict: TensorDictBase, offsets: Sequence[torch.Tensor] | None) -> TensorDictBase:
-        """Crop every in_key; ``offsets[i]`` holds ``[*batch, 2]`` uniforms for key ``i`` (``None``: centre)."""
+        """Crop every in_key; ``offsets[i]``: ``[*batch, 2]`` uniforms for key ``i`` (``None``: centre)."""
         for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
             images = tensordict.get(in_key, None)
             if images is None:
@@ -161,7 +171,9 @@ class RandomCrop(RandomTransform):
         if not self.random:
             return self._crop_all(tensordict, None)
         shape = (*tensordict.batch_size, 2)
-        return self._crop_all(tensordict, [self._draw_uniform(shape, tensordict.device) for _ in self.in_keys])
+        return self._crop_all(
+            tensordict, [self._draw_uniform(shape, tensordict.device) for _ in self.in_keys]
+        )
 
     def transform_observation_spec(self, observation_spec: Composite) -> Composite:
         for in_key, out_key in zip(self.in_keys, self.out_keys):
@@ -175,10 +187,8 @@ class RandomCrop(RandomTransform):
 
     def _cropped_spec(self, spec: TensorSpec, key: NestedKey) -> TensorSpec:
         shape = spec.shape
-        height, width = self._image_hw(shape)
+        self._image_hw(shape, key)
         h, w = self.size
-        if h > height or w > width:
-            raise ValueError(f"RandomCrop: crop {self.size} is larger than the {(height, width)} images of {key!r}.")
         if self.channels_last:
             new_shape = (*shape[:-3], h, w, shape[-1])
         else:
@@ -189,7 +199,9 @@ class RandomCrop(RandomTransform):
             return Bounded(low=low, high=high, shape=new_shape, dtype=spec.dtype, device=spec.device)
         if isinstance(spec, Unbounded):
             return Unbounded(shape=new_shape, dtype=spec.dtype, device=spec.device)
-        raise TypeError(f"RandomCrop: cannot crop a {type(spec).__name__} spec ({key!r}); expected Bounded or Unbounded.")
+        raise TypeError(
+            f"RandomCrop: cannot crop a {type(spec).__name__} spec ({key!r}); expected Bounded or Unbounded."
+        )
 
     def __repr__(self) -> str:
         return f"RandomCrop(in_keys={self.in_keys}, size={self.size}, random={self.random})"
