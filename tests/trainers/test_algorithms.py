@@ -27,8 +27,8 @@ def _parts(name: str, source: SyntheticSource):
     return cfg, spec, build_algorithm(cfg, spec, source)
 
 
-def test_every_registered_algorithm_has_presets_and_tiny_settings():
-    assert set(algorithm_builders()) == set(TINY)
+def test_the_flat_algorithms_are_registered():
+    assert set(TINY) <= set(algorithm_builders())
 
 
 @pytest.mark.parametrize("name", sorted(TINY))

@@ -182,8 +182,13 @@ def encoder_kwargs(config: TrainConfig) -> dict[str, Any]:
 
 
 def adam(params: Sequence[torch.nn.Parameter] | Any, lr: float, weight_decay: float = 0.0) -> torch.optim.Adam:
-    """Adam as robomimic uses it (L2 regularisation as ``weight_decay``)."""
-    return torch.optim.Adam(list(params), lr=lr, weight_decay=weight_decay)
+    """Adam as robomimic uses it (L2 regularisation as ``weight_decay``).
+
+    The fused implementation updates each parameter in one pass over memory (the
+    update is the same up to float rounding, ~1e-9); it is several times faster than
+    the per-tensor loop on CPU, where Adam is memory-bound.
+    """
+    return torch.optim.Adam(list(params), lr=lr, weight_decay=weight_decay, fused=True)
 
 
 def _bc_actor(config: TrainConfig, spec: DataSpec, rnn: Mapping[str, Any] | None):

@@ -102,6 +102,9 @@ class TrainingConfig:
         filter_key: restrict both splits to a named subset of episodes.
         checkpoint_every: epochs between two writes of the resumable ``last`` checkpoint.
         num_threads: torch intra-op threads (None leaves torch's default).
+        precision: ``"fp32"``, or ``"bf16"`` to run the recurrent cores and image trunks
+            in bfloat16 autocast (heads, losses and optimiser states stay float32; see
+            :mod:`manipagents.trainers.cores`).
     """
 
     num_epochs: int = 2000
@@ -113,6 +116,7 @@ class TrainingConfig:
     filter_key: str | None = None
     checkpoint_every: int = 1
     num_threads: int | None = None
+    precision: Literal["fp32", "bf16"] = "fp32"
 
 
 @dataclass

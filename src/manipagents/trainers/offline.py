@@ -40,6 +40,7 @@ from .config import TrainConfig, apply_overrides, config_from_dict, config_to_di
 from .distributed import DistributedContext, init_distributed
 from .evaluation import RolloutPolicy, evaluate, record_video
 from .logging import TRAIN_KEY, VALID_KEY, RunLogger, make_logger, write_video
+from .cores import configure_cores
 from .presets import rollout_horizon
 from .selection import SELECTION_TAGS, EvalResult, PolicySelection
 
@@ -503,6 +504,14 @@ def _image_size(spec: DataSpec) -> int | None:
     return sizes.pop() if sizes else None
 
 
+def _build(config: TrainConfig, spec: DataSpec, source: Any, device: torch.device) -> AlgorithmParts:
+    """The algorithm's parts, created on ``device``, in the configured precision."""
+    with device:  # networks and optimiser states are created on the training device
+        parts = build_algorithm(config, spec, source)
+    configure_cores([parts.loss, parts.policy], bf16=config.train.precision == "bf16")
+    return parts
+
+
 def _load_source(config: TrainConfig) -> Any:
     from manipagents.data import load_lerobot
 
@@ -589,8 +598,7 @@ def train(
     names = observation_keys(config, source)
     spec = data_spec(source, names)
     seed_everything(config.seed)
-    with device:  # networks and optimiser states are created on the training device
-        parts = build_algorithm(config, spec, source)
+    parts = _build(config, spec, source, device)
     context.broadcast_module(parts.loss)
     seed_everything(derive_seed(config.seed, 0, context.rank))
     normalizer = make_normalizer(config, source, spec)
@@ -712,8 +720,7 @@ def load_policy(path: str | Path, *, device: str | torch.device = "cpu") -> Load
     """Rebuild the networks of a checkpoint from its config and specs (no dataset needed)."""
     payload = load_checkpoint(path, device)
     config = config_from_dict(payload["config"])
-    with torch.device(device):
-        parts = build_algorithm(config, DataSpec.from_dict(payload["specs"]), None)
+    parts = _build(config, DataSpec.from_dict(payload["specs"]), None, torch.device(device))
     parts.loss.load_state_dict(payload["model"])
     parts.policy.eval()
     normalizer = normalizer_from_state(payload["normalizer"])

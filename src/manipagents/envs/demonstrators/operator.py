@@ -18,7 +18,7 @@ import numpy as np
 from manipagents.envs.base import HAND_DOWN, POS_SCALE, ROT_SCALE
 from manipagents.envs.demonstrators.profiles import OperatorProfile
 from manipagents.envs.demonstrators.scripts import Phase, TaskScript
-from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_rotvec, yaw_of, yaw_quat
+from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_mat, quat_to_rotvec, yaw_of, yaw_quat
 
 __all__ = ["ScriptedOperator"]
 
@@ -58,6 +58,7 @@ class ScriptedOperator:
         self.failures = 0
         self.attempts = 0
         self._noise = np.zeros(3)
+        self._gripper = -1.0
         self._yaw = yaw_of(_wxyz(obs["robot0_eef_quat"]))
         self._start_attempt(obs)
 
@@ -116,7 +117,7 @@ class ScriptedOperator:
         """The next 7-D action (float32, in ``[-1, 1]``)."""
         self._yaw = yaw_of(_wxyz(obs["robot0_eef_quat"]))
         if self.done:
-            return self._action(obs, None, -1.0)
+            return self._action(obs, None, self._gripper)
         phase = self._phases[self._phase_index]
         if self._pause_left > 0:
             self._pause_left -= 1
@@ -131,6 +132,7 @@ class ScriptedOperator:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if phase.align_xy is not None and np.linalg.norm(goal[:2] - eef[:2]) > phase.align_xy:
             target[2] = max(target[2], eef[2])  # line up before going down
+        self._gripper = phase.gripper
         return self._action(obs, target, phase.gripper, fast=phase.fast)
 
     def _last_gripper(self, phase: Phase) -> float:
@@ -140,7 +142,7 @@ class ScriptedOperator:
         """Advance the phase machine: reached, held long enough, dropped, stuck."""
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if phase.holding and self._held_offset is not None:
-            moved = np.linalg.norm(self.script.object_pos(obs) - eef - self._held_offset)
+            moved = np.linalg.norm(self._offset_in_hand(obs) - self._held_offset)
             if moved > self.script.hold_tolerance:
                 self._fail(obs)
                 return
@@ -177,7 +179,7 @@ class ScriptedOperator:
             if width < _MIN_GRASP_WIDTH:
                 self._fail(obs)
                 return
-            self._held_offset = self.script.object_pos(obs) - np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+            self._held_offset = self._offset_in_hand(obs)
         if self._phase_index + 1 < len(self._phases):
             self._enter(self._phase_index + 1)
             return
@@ -185,6 +187,11 @@ class ScriptedOperator:
             self.done = True
         else:
             self._fail(obs)
+
+    def _offset_in_hand(self, obs: Obs) -> np.ndarray:
+        """Object position relative to the end effector, in the hand frame."""
+        offset = self.script.object_pos(obs) - np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        return quat_to_mat(_wxyz(obs["robot0_eef_quat"])).T @ offset
 
     def _action(self, obs: Obs, target: np.ndarray | None, gripper: float, *, fast: bool = False) -> np.ndarray:
         p = self.profile

@@ -82,11 +82,13 @@ class TaskScript:
     def toss(self) -> list[Phase]:
         """Phases that throw the object out of the workspace (paired-dataset failures)."""
         lift = self.carry()[0]
-        out = np.array([0.6, -0.45, 1.1])
+        swing = np.array([0.3, -0.25, 1.05])
         return [
             lift,
-            Phase("swing", lambda o: np.array([0.3, -0.2, 1.05]), tolerance=0.12, fast=True),
-            Phase("throw", lambda o: out, gripper=-1.0, tolerance=0.02, hold=0, holding=False, fast=True),
+            Phase("swing", lambda o: swing, tolerance=0.15, fast=True),
+            # let go while still swinging outwards, then watch the object fly off
+            Phase("throw", lambda o: swing + 0.2, gripper=-1.0, tolerance=1.0, hold=12,
+                  holding=False, fast=True),
         ]
 
     def placed(self, obs: Obs) -> bool:
