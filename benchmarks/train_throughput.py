@@ -134,8 +134,9 @@ def bare_step(rnn: bool, device: torch.device) -> Callable[[], None]:
             head = nn.Linear(400, out_dim)
 
             def body(x: torch.Tensor) -> torch.Tensor:
-                with torch.backends.mkldnn.flags(enabled=device.type != "cpu"):
-                    features = core(x)[0]
+                torch.backends.mkldnn.enabled = device.type != "cpu"
+                features = core(x)[0]
+                torch.backends.mkldnn.enabled = True
                 return head(features)
 
             params = [*core.parameters(), *head.parameters()]

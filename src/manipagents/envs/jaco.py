@@ -53,8 +53,6 @@ _HAND = "jaco_arm/jaco_hand/"
 _REACH_DISTANCE = 0.03
 _LIFT_HEIGHT = 0.05
 _JACO_LIFT_TO = 0.42  # dm_control's lift target: the brick's lowest vertex 0.3 m above the floor
-import os
-_YAW_OFFSET = float(os.environ.get("YAWOFF", "0"))
 _DEFAULT_HORIZON = {"lift_brick": 250, "stack_2_bricks": 500}  # Zhu et al.: 100 / 500 steps at 20 Hz
 
 
@@ -323,6 +321,7 @@ class JacoDemonstrator:
 
     def reset(self, obs: dict[str, np.ndarray]) -> None:
         self.done = False
+        self.failures = 0
         self._phase = "approach"
         self._steps = 0
         self._yaw: float | None = None
@@ -344,6 +343,7 @@ class JacoDemonstrator:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if self._yaw is None:
             self._yaw = yaw_of(brick_quat)
+        yaw = self._yaw
         grip = brick
         finger_speed = float(np.max(np.abs(obs["robot0_gripper_qvel"])))
         phase = self._phase
@@ -355,14 +355,17 @@ class JacoDemonstrator:
         elif phase == "descend":
             target = grip
             if np.linalg.norm(target - eef) < 0.008:
-                self._phase, self._steps = "close", 0
+                self._phase, self._steps, self._hold = "close", 0, eef.copy()
         elif phase == "close":
-            target = grip
+            target = self._hold  # keep still while the fingers close (they nudge the brick)
             if self._steps > 5 and finger_speed < 0.05:  # the fingers have closed on the brick
                 self._phase, self._steps = "lift", 0
-        else:  # lift (and hold)
+        else:  # lift (and hold); the brick staying behind means a missed grasp: retry
             target = np.array([eef[0], eef[1], _JACO_LIFT_TO])
-        return target, self._yaw
+            if eef[2] - brick[2] > 0.06:
+                self._phase, self._steps, self._yaw = "approach", 0, None
+                self.failures += 1
+        return target, yaw
 
     # ------------------------------------------------------------------ acting
     def act(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -374,7 +377,7 @@ class JacoDemonstrator:
         if speed > max_speed:
             v *= max_speed / speed
         # hand pointing down (pinch site z axis along -z), fingers across the brick's short side
-        desired = quat_mul(yaw_quat(yaw + _YAW_OFFSET), np.array([0.0, 1.0, 0.0, 0.0]))
+        desired = quat_mul(yaw_quat(yaw), np.array([0.0, 1.0, 0.0, 0.0]))
         current = np.asarray(obs["robot0_eef_quat"], dtype=np.float64)[[3, 0, 1, 2]]
         w = 2.0 * quat_to_rotvec(_closest(quat_mul(desired, quat_conj(current)), np.pi))
         jac = self._jacobian(obs)
