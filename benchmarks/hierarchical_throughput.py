@@ -4,7 +4,8 @@ One step is everything a trainer does per batch except sampling it: the losses, 
 backward passes, every optimiser's step and (IRIS) the target update —
 
 * ours: :meth:`manipagents.trainers.OfflineTrainer.optimize` with the parts of the
-  ``hbc/low_dim/ph`` / ``iris/low_dim/ph`` presets (Tables 12 and 13), in float32 and
+  ``hbc/low_dim/ph`` / ``iris/low_dim/ph`` presets (Tables 12 and 13), set up as
+  ``train()`` does (:func:`~manipagents.trainers.cores.configure_cores`), in float32 and
   with ``train.precision=bf16`` (the LSTM in bfloat16 autocast);
 * robomimic 0.3.0: ``algo.process_batch_for_training`` + ``algo.train_on_batch`` with the
   same hyperparameters (its paper-config generator's HBC/IRIS settings, planner latent
@@ -27,6 +28,7 @@ import json
 import statistics
 import time
 from collections.abc import Callable
+from itertools import pairwise
 
 import torch
 from tensordict import TensorDict
@@ -43,15 +45,13 @@ def ours_step(algorithm: str, batch_size: int, seq_len: int, precision: str) -> 
     from manipagents.trainers import OfflineTrainer, build_algorithm, get_preset
     from manipagents.trainers.algorithms import DataSpec
     from manipagents.trainers.config import apply_overrides
+    from manipagents.trainers.cores import configure_cores
 
     config = apply_overrides(get_preset(f"{algorithm}/low_dim/ph"), [f"train.precision={precision}"])
     shapes = {("observation", k): (d,) for k, d in LOW_DIM.items()}
     spec = DataSpec(shapes, {k: "float32" for k in shapes}, ACTION_DIM)
     parts = build_algorithm(config, spec, None)
-    if precision == "bf16":
-        from manipagents.trainers.precision import use_bfloat16
-
-        use_bfloat16([parts.loss, parts.policy])
+    configure_cores([parts.loss, parts.policy], bf16=precision == "bf16")  # as train() does
     b, t = batch_size, seq_len
     obs = {k: torch.randn(b, t, *s) for k, s in shapes.items()}
     batch = TensorDict(
@@ -132,7 +132,7 @@ def robomimic_step(algorithm: str, batch_size: int, seq_len: int) -> Callable[[]
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for i, (a, b) in enumerate(zip(sizes[:-1], sizes[1:])):
+    for i, (a, b) in enumerate(pairwise(sizes)):
         layers.append(nn.Linear(a, b))
         if i < len(sizes) - 2:
             layers.append(nn.ReLU())

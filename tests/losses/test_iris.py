@@ -207,6 +207,9 @@ def test_value_steers_subgoal_choice_towards_success_on_paired_data():
     loss.eval()
     hbc = loss.planner.propose(condition)
     iris = ValueGuidedPlanner(loss.planner, loss.state_value(10), num_subgoals=10).propose(condition)
-    right = lambda subgoal: (subgoal[:, 0] > condition[POS][:, 0]).float().mean()  # noqa: E731
+
+    def right(subgoal: torch.Tensor) -> float:
+        return float((subgoal[:, 0] > condition[POS][:, 0]).float().mean())
+
     assert 0.2 < right(hbc) < 0.8, "the planner proposes both outcomes, as the data does"
     assert right(iris) > 0.9, "the value picks the subgoals that lead to success"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import pytest
 import torch
@@ -87,7 +88,7 @@ def test_planner_flat_subgoals_round_trip_in_sorted_key_order():
 class _FixedSampler(nn.Module):
     """Proposes the same candidate actions for every state."""
 
-    in_keys = [A]
+    in_keys = (A,)
 
     def __init__(self, candidates: torch.Tensor) -> None:
         super().__init__()
@@ -101,7 +102,7 @@ class _FixedSampler(nn.Module):
 class _QuadraticCritic(nn.Module):
     """Q_0(s, a) = -(a - s_0)^2 (member 0); other members are never used for the value."""
 
-    in_keys = [A]
+    in_keys = (A,)
 
     def forward(self, observation, action, member=None):
         assert member == 0, "the state value uses critic 0 only"
@@ -117,7 +118,7 @@ def test_state_value_is_the_best_sampled_action_value():
     torch.testing.assert_close(value(obs), torch.tensor([[-0.01], [-0.25], [-4.0]]))
 
     class Shift(nn.Module):  # a "perturbation" adding 0.1 to every candidate
-        in_keys = [A]
+        in_keys = (A,)
 
         def forward(self, observation, action):
             return action + 0.1
@@ -129,7 +130,7 @@ def test_state_value_is_the_best_sampled_action_value():
 class _LinearValue(nn.Module):
     """V(s) = w . a (hand-built)."""
 
-    in_keys = [A]
+    in_keys = (A,)
 
     def __init__(self, weight) -> None:
         super().__init__()
@@ -155,7 +156,7 @@ def test_value_guided_planner_keeps_the_argmax_over_subgoal_values():
     with pytest.raises(ValueError, match="not subgoal entries"):
 
         class ReadsC(_LinearValue):
-            in_keys = [C]
+            in_keys = (C,)
 
         ValueGuidedPlanner(planner, ReadsC([1.0]))
 
@@ -163,7 +164,7 @@ def test_value_guided_planner_keeps_the_argmax_over_subgoal_values():
 class _ObservationPlanner(nn.Module):
     """Proposes ``10 * obs + call number`` and records which batch rows it planned for."""
 
-    in_keys = [A]
+    in_keys = (A,)
     subgoal_dim = 3
 
     def __init__(self) -> None:
@@ -205,13 +206,13 @@ def test_policy_refreshes_subgoal_and_actor_state_every_h_steps_per_env():
     goal = torch.zeros(2, steps, 3)
     for env, starts in refresh_steps.items():
         refresh[env, starts] = True
-        for start, end in zip(starts, [*starts[1:], steps]):
+        for start, end in pairwise([*starts, steps]):
             goal[env, start:end] = 10 * obs[env, start]
     # only the environments due for a subgoal were planned for: calls at steps 0, 2, 4, 6, 8, 10
     assert planner.calls == [2, 1, 1, 1, 1, 1]
     offsets = torch.stack(subgoals, 1) - goal  # the call number, constant within a block
     for env, starts in refresh_steps.items():
-        for start, end in zip(starts, [*starts[1:], steps]):
+        for start, end in pairwise([*starts, steps]):
             block = offsets[env, start:end]
             torch.testing.assert_close(block, torch.full_like(block, float(offsets[env, start, 0].round())))
     goal = torch.stack(subgoals, 1)

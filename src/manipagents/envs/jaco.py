@@ -125,8 +125,10 @@ class JacoEnv(DMControlWrapper):
 
     # ------------------------------------------------------------------ specs
     def _make_specs(self, env) -> None:
+        self._env.reset()  # composer compiles the episode's model (and its state size) at reset
         super()._make_specs(env)
         dm_spec = self._env.observation_spec()
+        self._has_features = any(k.endswith("/position") for k in dm_spec)
         obs = Composite(shape=())
         vec = functools.partial(Unbounded, dtype=torch.float32, device=self.device)
         for key, n in (
@@ -153,10 +155,6 @@ class JacoEnv(DMControlWrapper):
     def physics(self):
         return self._env.physics
 
-    @property
-    def _has_features(self) -> bool:
-        return any(k.endswith("/position") for k in self._env.observation_spec())
-
     # ------------------------------------------------------------------ reading
     def _brick_names(self) -> list[str]:
         """Observation prefixes of the bricks, the one to move first."""
@@ -168,11 +166,16 @@ class JacoEnv(DMControlWrapper):
             props = [task._bricks[order[1]], task._bricks[order[0]]]
         return [p.mjcf_model.model for p in props]
 
-    def _bricks(self, obs: dict[str, np.ndarray] | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
-        """(centre position, wxyz quaternion) of the bricks, the one to move first."""
-        if obs is None:
-            obs = {k: np.asarray(v)[0] for k, v in self._env._observation_updater.get_observation().items()}
-        return [(obs[f"{n}/position"], obs[f"{n}/orientation"]) for n in self._brick_names()]
+    def _bricks(self) -> list[tuple[np.ndarray, np.ndarray]]:
+        """(centre position, wxyz quaternion) of the bricks, the one to move first.
+
+        The same values as dm_control's ``<brick>/position`` and ``/orientation``
+        observables, read from the physics so that the vision variants have them too.
+        """
+        data = self.physics.named.data
+        return [
+            (data.site_xpos[f"{n}/bounding_box"].copy(), data.xquat[f"{n}/"].copy()) for n in self._brick_names()
+        ]
 
     def _success(self) -> bool:
         return bool(self._env.task.get_reward(self.physics) >= 1.0 - 1e-6)
@@ -180,14 +183,12 @@ class JacoEnv(DMControlWrapper):
     def _stage(self, success: bool) -> int:
         if success:
             return self.stages.success_stage
-        physics = self.physics
-        pinch = physics.bind(self._env.task._hand.pinch_site).xpos
-        (pos, _), *_ = self._bricks()
+        pinch = self.physics.bind(self._env.task._hand.pinch_site).xpos
+        bricks = self._bricks()
+        pos = bricks[0][0]
         reached = np.linalg.norm(pinch - pos) < _REACH_DISTANCE
-        if self.base_task == "stack_2_bricks":
-            table = self._bricks()[1][0][2]
-            lifted = pos[2] > table + _LIFT_HEIGHT
-            return 2 if lifted else int(reached)
+        if self.base_task == "stack_2_bricks" and pos[2] > bricks[1][0][2] + _LIFT_HEIGHT:
+            return 2
         return int(reached)
 
     def read_obs(self, observations: dict[str, Any]) -> dict[str, Any]:
@@ -206,7 +207,7 @@ class JacoEnv(DMControlWrapper):
             "robot0_eef_quat": wxyz_to_xyzw(eef_quat),
         }
         if self._has_features:
-            bricks = self._bricks(o)
+            bricks = self._bricks()
             parts = []
             for pos, quat in bricks:
                 parts += [pos, wxyz_to_xyzw(quat)]
@@ -293,11 +294,13 @@ class JacoDemonstrator:
     ``J`` is the pinch site's 6x6 Jacobian over the arm joints (computed on a private
     copy of the arm model at the observed joint angles), ``v`` a capped proportional
     step towards the phase target and ``w`` turns the hand to point down with its fingers
-    closing across the brick's short side. Phases: above the brick, down to it, close
-    the fingers, lift (and, for stacking, carry over the base brick, lower, open).
+    closing across the brick's short side. Phases: above the brick, down to it, close the
+    fingers (holding still until they stop), lift; a brick left behind starts a new
+    attempt. The profile sets the hand speed (``speed`` 0.01 m/step is 0.25 m/s) and the
+    aiming error. Only ``lift_brick`` is scripted.
 
     Observation-only: it reads ``robot0_joint_pos_sin/cos``, ``robot0_eef_pos``,
-    ``robot0_eef_quat``, ``robot0_gripper_qpos`` and ``object`` (so the ``_features``
+    ``robot0_eef_quat``, ``robot0_gripper_qvel`` and ``object`` (so the ``_features``
     variants). ``act`` returns a 9-D float32 action.
     """
 
@@ -305,6 +308,8 @@ class JacoDemonstrator:
         from dm_control import manipulation
 
         dm_name, self.base_task = _split_name(task, "low_dim")
+        if self.base_task != "lift_brick":
+            raise NotImplementedError(f"the scripted Jaco demonstrator handles lift_brick only, not {task!r}")
         self.profile = profile
         self.rng = np.random.default_rng(seed)
         env = manipulation.load(dm_name, seed=0)
@@ -322,9 +327,13 @@ class JacoDemonstrator:
     def reset(self, obs: dict[str, np.ndarray]) -> None:
         self.done = False
         self.failures = 0
+        self._start_attempt()
+
+    def _start_attempt(self) -> None:
         self._phase = "approach"
         self._steps = 0
         self._yaw: float | None = None
+        self._aim = self.rng.normal(0.0, self.profile.aim_error, 3)
 
     # ------------------------------------------------------------------ kinematics
     def _jacobian(self, obs: dict[str, np.ndarray]) -> np.ndarray:
@@ -344,7 +353,7 @@ class JacoDemonstrator:
         if self._yaw is None:
             self._yaw = yaw_of(brick_quat)
         yaw = self._yaw
-        grip = brick
+        grip = brick + self._aim
         finger_speed = float(np.max(np.abs(obs["robot0_gripper_qvel"])))
         phase = self._phase
         self._steps += 1
@@ -363,8 +372,8 @@ class JacoDemonstrator:
         else:  # lift (and hold); the brick staying behind means a missed grasp: retry
             target = np.array([eef[0], eef[1], _JACO_LIFT_TO])
             if eef[2] - brick[2] > 0.06:
-                self._phase, self._steps, self._yaw = "approach", 0, None
                 self.failures += 1
+                self._start_attempt()
         return target, yaw
 
     # ------------------------------------------------------------------ acting
@@ -373,7 +382,7 @@ class JacoDemonstrator:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         v = 0.5 * (target - eef) / 0.04  # m/s to close half the gap in one 40 ms step
         speed = float(np.linalg.norm(v))
-        max_speed = 0.25 * self.profile.speed / 0.01
+        max_speed = 25.0 * self.profile.speed
         if speed > max_speed:
             v *= max_speed / speed
         # hand pointing down (pinch site z axis along -z), fingers across the brick's short side

@@ -126,7 +126,13 @@ class ManipulationTorchEnv(EnvBase):
         out["terminated"] = torch.tensor([terminated])
         out["truncated"] = torch.tensor([truncated])
         out["done"] = torch.tensor([terminated or truncated])
-        return TensorDict(out, batch_size=(), device=self.device)
+        return self._tensordict(out)
+
+    def _tensordict(self, out: dict[str, Any]) -> TensorDictBase:
+        # the tensors are built on the CPU: only a non-CPU env pays for a device transfer
+        if self.device is None or self.device.type == "cpu":
+            return TensorDict(out, batch_size=())
+        return TensorDict(out, batch_size=()).to(self.device)
 
     def _reset(
         self, tensordict: TensorDictBase | None = None, *, state: Any = None, **kwargs: Any
@@ -140,7 +146,7 @@ class ManipulationTorchEnv(EnvBase):
         out = self._output(obs, info)
         false = torch.zeros(1, dtype=torch.bool)
         out.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return TensorDict(out, batch_size=(), device=self.device)
+        return self._tensordict(out)
 
     def _set_seed(self, seed: int | None) -> None:
         self._env.reset(seed=seed)

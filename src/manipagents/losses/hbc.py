@@ -28,7 +28,7 @@ from manipagents.losses.bc_rnn import BCRNNLoss
 from manipagents.modules.critics import evaluation_mode
 from manipagents.modules.hierarchical import SubgoalPlanner
 
-__all__ = ["HBCLoss", "HBC_MODES"]
+__all__ = ["HBC_MODES", "HBCLoss"]
 
 HBC_MODES = ("separate", "cascade")
 

@@ -35,7 +35,7 @@ from torchrl.envs.transforms import Compose, TensorDictPrimer
 from manipagents.modules.critics import ActionSampler, PerturbationActor, QEnsemble
 from manipagents.modules.vae import VAE
 
-__all__ = ["SubgoalPlanner", "SubgoalProposer", "BCQStateValue", "ValueGuidedPlanner", "HierarchicalPolicy"]
+__all__ = ["BCQStateValue", "HierarchicalPolicy", "SubgoalPlanner", "SubgoalProposer", "ValueGuidedPlanner"]
 
 
 def _as_tuple(key: NestedKey) -> tuple[str, ...]:

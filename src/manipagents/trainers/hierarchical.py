@@ -20,7 +20,6 @@ import dataclasses
 from dataclasses import dataclass, field
 from typing import Any, Literal
 
-
 from .algorithms import (
     AlgorithmParts,
     DataSpec,
@@ -42,7 +41,7 @@ from .config import (
 )
 from .presets import DATASET_TYPES, _base, register_preset
 
-__all__ = ["PlannerConfig", "HBCConfig", "IRISConfig", "build_hbc", "build_iris"]
+__all__ = ["HBCConfig", "IRISConfig", "PlannerConfig", "build_hbc", "build_iris"]
 
 
 @dataclass

@@ -1,0 +1,156 @@
+"""Collected datasets: LeRobot's reader sees what was rolled out; replays, recipes, subsets."""
+
+import argparse
+import json
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+
+from manipagents.envs import TASKS
+from manipagents.envs.collect import (
+    _frames,
+    _rollout,
+    add_collect_arguments,
+    collect_dataset,
+    plan_episodes,
+    run_collect,
+)
+
+lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+
+
+def _table(root):
+    return pq.read_table(sorted((root / "data").rglob("*.parquet"))[0]).to_pandas()
+
+
+def _sidecar(root):
+    return json.loads((root / "meta" / "manipagents.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def lift_ph(tmp_path_factory):
+    root = tmp_path_factory.mktemp("collect") / "lift_ph"
+    return collect_dataset("Lift", "ph", 3, "low_dim", root, seed=7, show_progress=False)
+
+
+def test_lerobot_dataset_loads_the_rolled_out_values(lift_ph):
+    dataset = lerobot_dataset.LeRobotDataset("local/lift_ph", root=lift_ph)
+    assert dataset.num_episodes == 3 and dataset.fps == 20
+    expected = [_frames(_rollout(("Lift", "low_dim", 84, spec))[1]) for spec in plan_episodes("Lift", "ph", 3, 7)]
+    assert len(dataset) == sum(len(e["action"]) for e in expected)
+    index = 0
+    for episode, frames in enumerate(expected):
+        for t in range(len(frames["action"])):
+            item = dataset[index]
+            assert item["episode_index"].item() == episode and item["frame_index"].item() == t
+            for name in ("observation.robot0_eef_pos", "observation.object", "action"):
+                np.testing.assert_array_equal(item[name].numpy(), frames[name][t])
+            for name in ("next.success", "next.done", "next.reward"):
+                assert item[name].item() == frames[name][t, 0]
+            np.testing.assert_allclose(item["state"].numpy(), frames["state"][t], rtol=1e-6, atol=1e-6)
+            index += 1
+        assert frames["next.success"][-1, 0] and frames["next.done"][-1, 0]
+        assert not frames["next.done"][:-1].any()
+    assert item["task"] == "lift the cube"
+
+
+def test_replaying_stored_actions_reproduces_the_episode(lift_ph):
+    table = _table(lift_ph)
+    env = TASKS["Lift"]()
+    for episode, rows in table.groupby("episode_index"):
+        states = np.stack(rows["state"].to_numpy())
+        actions = np.stack(rows["action"].to_numpy())
+        env.reset(options={"state": states[0]})
+        for t, action in enumerate(actions):
+            np.testing.assert_array_equal(env.get_state(), states[t])  # exact, float64
+            _, _, terminated, _, info = env.step(action)
+        assert info["success"] == rows["next.success"].iloc[-1] == terminated
+
+
+def test_episode_info_and_meta(lift_ph):
+    side = _sidecar(lift_ph)
+    info = side["episode_info"]
+    assert [i["profile"] for i in info] == ["ph"] * 3 and all(i["success"] for i in info)
+    assert [i["length"] for i in info] == _table(lift_ph).groupby("episode_index").size().tolist()
+    assert len({i["seed"] for i in info}) == 3
+    assert side["meta"]["env"] == {
+        "name": "Lift",
+        "kwargs": {"obs_mode": "low_dim", "image_size": 84, "reward": "sparse", "horizon": 400},
+    }
+    assert sorted(side["splits"]["train"] + side["splits"]["valid"]) == [0, 1, 2]
+
+
+def test_mh_recipe_filter_keys_and_stratified_split(tmp_path):
+    root = collect_dataset("Lift", "mh", 12, "low_dim", tmp_path / "mh", seed=1, show_progress=False)
+    side = _sidecar(root)
+    keys, info = side["filter_keys"], side["episode_info"]
+    assert sorted(keys["better"] + keys["okay"] + keys["worse"]) == list(range(12))
+    assert all(info[e]["profile"] == "worse" for e in keys["worse"])
+    assert keys["worse_okay"] == sorted(keys["worse"] + keys["okay"])
+    assert set(keys["okay_better"]) == set(keys["okay"]) | set(keys["better"])
+    operators = {i["operator"] for i in info}
+    assert len(operators) == 6  # two operators per quality
+    # 20% / 50%: drawn within each operator (two episodes each here: at least one each)
+    for key in ("20_percent", "50_percent"):
+        assert {info[e]["operator"] for e in keys[key]} == operators
+    valid = side["splits"]["valid"]
+    assert len({info[e]["operator"] for e in valid}) == 6 and not set(valid) & set(side["splits"]["train"])
+
+
+def test_paired_recipe_shares_initial_states():
+    specs = plan_episodes("PickPlaceCan", "paired", 6, seed=0)
+    assert [s.profile for s in specs] == ["ph", "toss"] * 3
+    assert all(specs[2 * k].seed == specs[2 * k + 1].seed for k in range(3))
+    assert len({s.seed for s in specs}) == 3
+    with pytest.raises(ValueError, match="even"):
+        plan_episodes("PickPlaceCan", "paired", 5)
+    with pytest.raises(ValueError, match="Lift"):
+        plan_episodes("Lift", "paired", 4)
+
+
+def test_mg_recipe_checkpoints_are_graded():
+    specs = plan_episodes("PickPlaceCan", "mg", 26, seed=0)
+    competences = [s.competence for s in specs]
+    assert len(set(competences)) == 13 and competences == sorted(competences)
+    assert all(s.max_steps == 150 and s.fixed_length and s.keep_failures for s in specs)
+
+
+def test_image_dataset_stores_exact_frames(tmp_path):
+    root = collect_dataset("Stack", "ph", 1, "image", tmp_path / "img", image_mode="image", image_size=32,
+                           show_progress=False)
+    dataset = lerobot_dataset.LeRobotDataset("local/img", root=root)
+    spec = plan_episodes("Stack", "ph", 1, 0)[0]
+    frames = _frames(_rollout(("Stack", "all", 32, spec))[1])
+    for t in (0, len(dataset) - 1):
+        image = dataset[t]["observation.images.robot0_eye_in_hand"]  # float CHW in [0, 1]
+        np.testing.assert_array_equal(
+            (image.permute(1, 2, 0).numpy() * 255).round().astype(np.uint8),
+            frames["observation.images.robot0_eye_in_hand"][t],
+        )
+    assert "observation.object" in dataset.features  # image datasets keep the low-dim observations
+
+
+@pytest.mark.slow
+def test_same_seed_same_dataset_with_workers_and_video(tmp_path):
+    one = collect_dataset("Lift", "mh", 6, "image", tmp_path / "one", workers=1, seed=3, image_size=32,
+                          show_progress=False)
+    two = collect_dataset("Lift", "mh", 6, "image", tmp_path / "two", workers=2, seed=3, image_size=32,
+                          show_progress=False)
+    assert _table(one).equals(_table(two))
+    assert _sidecar(one) == _sidecar(two)
+    video = lerobot_dataset.LeRobotDataset("local/one", root=one, video_backend="pyav")  # torchcodec needs system FFmpeg
+    spec = plan_episodes("Lift", "mh", 6, 3)[0]
+    frames = _frames(_rollout(("Lift", "all", 32, spec))[1])
+    decoded = (video[3]["observation.images.agentview"].permute(1, 2, 0).numpy() * 255).astype(float)
+    assert np.abs(decoded - frames["observation.images.agentview"][3]).mean() < 8  # lossy mp4
+
+
+def test_command_line_arguments(tmp_path):
+    parser = add_collect_arguments(argparse.ArgumentParser())
+    args = parser.parse_args(["--task", "Stack", "--profile", "better", "--episodes", "1", "--obs", "low_dim",
+                              "--out", str(tmp_path / "cli"), "--seed", "2", "--no-progress"])
+    root = run_collect(args)
+    assert _sidecar(root)["episode_info"][0]["profile"] == "better"
+    with pytest.raises(SystemExit):
+        parser.parse_args(["--task", "Lift", "--profile", "expert", "--episodes", "1", "--out", "x"])

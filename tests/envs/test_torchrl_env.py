@@ -1,0 +1,109 @@
+"""TorchRL side of the tabletop tasks: specs, keys, batching, horizons, state resets."""
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs.utils import check_env_specs
+
+from manipagents.envs import default_horizon, make_env, reset_to_state
+from manipagents.envs.torchrl_env import ManipulationTorchEnv
+
+
+@pytest.mark.parametrize("task", ["Lift", "PickPlaceCan", "NutAssemblySquare", "Stack"])
+@pytest.mark.parametrize("obs_mode", ["low_dim", "image", "all"])
+def test_check_env_specs(task, obs_mode):
+    env = make_env(task, obs_mode=obs_mode, seed=0, image_size=32)
+    check_env_specs(env)
+
+
+def test_nested_keys_and_signals():
+    env = make_env("Stack", obs_mode="all", extra_obs=("eef_vel",), seed=0, image_size=48)
+    td = env.rollout(4)
+    nxt = td["next"]
+    assert nxt["observation", "object"].shape == (4, 23)
+    assert nxt["observation", "images", "agentview"].shape == (4, 48, 48, 3)
+    assert nxt["observation", "images", "robot0_eye_in_hand"].dtype == torch.uint8
+    assert nxt["observation", "robot0_eef_vel_lin"].shape == (4, 3)
+    assert nxt["success"].dtype == torch.bool and nxt["success"].shape == (4, 1)
+    assert nxt["stage"].dtype == torch.int64 and nxt["stage"].shape == (4, 1)
+    assert td["state"].dtype == torch.float64
+    assert td["is_init"][0].item() and not td["is_init"][1:].any()
+    # the tensors are the gymnasium observations under nested keys
+    task = env.base_env.task
+    np.testing.assert_array_equal(nxt["state"][-1].numpy(), task.get_state())
+
+
+def test_default_horizons_follow_robomimic_table_5():
+    assert default_horizon("Lift") == 400 and default_horizon("can", "mh") == 500
+    assert default_horizon("square", "worse_okay") == 500 and default_horizon("Stack") == 500
+    env = make_env("Lift", seed=0)
+    assert env.transform[0].max_steps == 400
+    short = make_env("Lift", horizon=5, seed=0)
+    td = short.rollout(20, break_when_any_done=False)
+    assert td["next", "truncated"][:5].squeeze(-1).tolist() == [False] * 4 + [True]
+    assert td["is_init"][5].item()  # auto-reset after the horizon
+
+
+def test_success_terminates_and_is_reported():
+    env = make_env("Lift", seed=0)
+    td = env.reset()
+    base = env.base_env.task
+    cube = base.model.jnt_qposadr[base.model.joint("cube_free").id]
+    base.data.qpos[cube + 2] = 0.95  # the cube high above the table
+    td["action"] = torch.zeros(7)
+    out = env.step(td)["next"]
+    assert out["success"].item() and out["terminated"].item() and out["done"].item()
+    assert out["reward"].item() == 1.0 and out["stage"].item() == 2
+
+
+def test_batched_reset_to_state_restores_every_env():
+    env = make_env("PickPlaceCan", num_envs=2, seed=3)
+    start = env.reset()
+    env.rollout(6, break_when_any_done=False)
+    restored = reset_to_state(env, start["state"])
+    torch.testing.assert_close(restored["state"], start["state"])
+    torch.testing.assert_close(restored["observation", "object"], start["observation", "object"])
+    assert start["observation", "object"][0].ne(start["observation", "object"][1]).any()
+    with pytest.raises(ValueError, match="shape"):
+        reset_to_state(env, start["state"][:1])
+
+
+def test_demonstration_curriculum_resets():
+    env = ManipulationTorchEnv("Lift")
+    env.set_seed(0)
+    stored = torch.stack([env.reset()["state"] for _ in range(3)])
+    env.set_reset_states([stored[:1].numpy(), stored[1:].numpy()], random_reset_prob=0.0)
+    for _ in range(6):
+        state = env.reset()["state"]
+        assert (state - stored).abs().amax(-1).min() == 0
+    env.set_reset_states(None)
+    assert (env.reset()["state"] - stored).abs().amax(-1).min() > 0
+    with pytest.raises(ValueError, match="random_reset_prob"):
+        env.set_reset_states([stored.numpy()], random_reset_prob=2.0)
+
+
+@pytest.mark.slow
+def test_parallel_env_matches_serial_env():
+    serial = make_env("Lift", num_envs=2, seed=5)
+    parallel = make_env("Lift", num_envs=2, seed=5, parallel=True)
+    try:
+        check_env_specs(parallel)
+        serial.set_seed(5)
+        parallel.set_seed(5)
+        a = serial.rollout(5, break_when_any_done=False)
+        actions = a["action"]
+        td = parallel.reset()
+        for t in range(5):
+            td["action"] = actions[:, t]
+            td = parallel.step(td)
+            torch.testing.assert_close(td["next", "state"], a["next", "state"][:, t])
+            td = td["next"]
+        restored = reset_to_state(parallel, a["state"][:, 0])
+        torch.testing.assert_close(restored["state"], a["state"][:, 0])
+    finally:
+        parallel.close()
+
+
+def test_unknown_task_names_are_explained():
+    with pytest.raises(ValueError, match="did you mean"):
+        make_env("Lfit")
