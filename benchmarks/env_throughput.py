@@ -8,7 +8,8 @@ it runs in its own virtualenv: pass its interpreter with ``--robosuite-python`` 
 
     python benchmarks/env_throughput.py --robosuite-python /path/to/venv/bin/python
 
-Rows: ours (gymnasium API, low-dim; TorchRL ``make_env``; two 84x84 cameras), dm_control
+Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasps; TorchRL
+``make_env``; two 84x84 cameras), dm_control
 ``lift_brick_features`` (the ``manipulation`` suite's raw ``Environment.step``), robosuite
 ``Lift`` (Panda, default OSC_POSE controller, low-dim; one 84x84 camera with
 ``--robosuite-camera``). Ratios are printed against robosuite and dm_control.
@@ -74,6 +75,32 @@ def ours(obs_mode: str, steps: int, repeats: int) -> float:
     return _median_rate(env.step, lambda: env.reset(), steps, repeats, 7)
 
 
+def ours_demonstrations(steps: int, repeats: int) -> float:
+    """Lift driven by the proficient scripted operator (reach, grasp, lift: contacts);
+    only ``env.step`` is timed."""
+    from manipagents.envs import Lift
+    from manipagents.envs.demonstrators import make_demonstrator
+
+    env = Lift()
+    rates = []
+    for repeat in range(repeats):
+        timed, done, episode = 0.0, 0, 0
+        while done < steps:
+            obs, _ = env.reset(seed=1000 * repeat + episode)
+            operator = make_demonstrator("Lift", "ph", seed=episode)
+            operator.reset(obs)
+            episode += 1
+            terminated = False
+            while not terminated and done < steps:
+                action = operator.act(obs)
+                start = time.perf_counter()
+                obs, _, terminated, _, _ = env.step(action)
+                timed += time.perf_counter() - start
+                done += 1
+        rates.append(steps / timed)
+    return statistics.median(rates)
+
+
 def ours_torchrl(steps: int, repeats: int) -> float:
     import torch
 
@@ -128,6 +155,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
     results: dict[str, float] = {}
     rows = [
         ("ours Lift low-dim (gymnasium)", lambda: ours("low_dim", args.steps, args.repeats)),
+        ("ours Lift low-dim, scripted grasps (gymnasium)", lambda: ours_demonstrations(args.steps, args.repeats)),
         ("ours Lift low-dim (TorchRL make_env)", lambda: ours_torchrl(args.steps, args.repeats)),
         ("ours Lift two 84x84 cameras (gymnasium)", lambda: ours("image", image_steps, args.repeats)),
         ("dm_control lift_brick_features", lambda: dm_control_lift_brick(args.steps, args.repeats)),

@@ -146,11 +146,12 @@ def test_same_seed_same_dataset_with_workers_and_video(tmp_path):
     assert np.abs(decoded - frames["observation.images.agentview"][3]).mean() < 8  # lossy mp4
 
 
-def test_command_line_arguments(tmp_path):
+def test_command_line_arguments(tmp_path, capsys):
     parser = add_collect_arguments(argparse.ArgumentParser())
     args = parser.parse_args(["--task", "Stack", "--profile", "better", "--episodes", "1", "--obs", "low_dim",
                               "--out", str(tmp_path / "cli"), "--seed", "2", "--no-progress"])
-    root = run_collect(args)
-    assert _sidecar(root)["episode_info"][0]["profile"] == "better"
+    assert run_collect(args) == 0
+    assert str(tmp_path / "cli") in capsys.readouterr().out
+    assert _sidecar(tmp_path / "cli")["episode_info"][0]["profile"] == "better"
     with pytest.raises(SystemExit):
         parser.parse_args(["--task", "Lift", "--profile", "expert", "--episodes", "1", "--out", "x"])

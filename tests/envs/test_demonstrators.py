@@ -40,7 +40,6 @@ def test_length_grows_as_quality_drops():
     assert 2.0 < lengths["worse"] / lengths["ph"] < 5.0
 
 
-@pytest.mark.slow
 def test_length_ordering_on_can():
     lengths = {p: np.mean([_run("PickPlaceCan", p, seed)["length"] for seed in range(6)]) for p in
                ("ph", "better", "okay", "worse")}

@@ -58,7 +58,6 @@ def test_reset_to_a_stored_state(lift_env):
     torch.testing.assert_close(restored["observation", "robot0_eef_pos"], start["observation", "robot0_eef_pos"])
 
 
-@pytest.mark.slow
 def test_scripted_jaco_operator_lifts_the_brick():
     env = make_env("jaco/lift_brick_features", seed=1, reward="staged")
     operator = make_demonstrator("jaco/lift_brick", "ph", seed=0)

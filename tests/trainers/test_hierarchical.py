@@ -100,3 +100,31 @@ def test_short_run_with_rollouts_and_a_reloaded_policy(tmp_path, preset):
     env.close()
     assert rollout["action"].shape == (2, 12, 7)
     assert rollout["subgoal_step"][0, :11, 0].tolist() == list(range(11))
+
+
+def test_interrupted_iris_run_resumes_exactly(tmp_path):
+    from manipagents.trainers import load_checkpoint, resume
+
+    source = SyntheticSource()
+    overrides = [
+        *SMALL, *SMALL_VALUE, "train.num_epochs=3", "train.steps_per_epoch=3", "train.batch_size=8",
+        "train.validation_batches=1", "eval.every_epochs=0", "logging.progress=false", "logging.plot=false",
+    ]
+    config = apply_overrides(get_preset("iris/low_dim/ph"), overrides)
+    full = train(config, source=source, run_dir=tmp_path / "full")
+
+    class Interrupted(Exception):
+        pass
+
+    def stop_after_two(trainer, epoch, metrics):
+        if epoch == 2:
+            raise Interrupted
+
+    with pytest.raises(Interrupted):
+        train(config, source=source, run_dir=tmp_path / "cut", callbacks=[stop_after_two])
+    resumed = resume(tmp_path / "cut", source=source)
+    keys = ["train/loss_value_qvalue", "train/loss_planner", "valid/loss"]
+    assert [[row[k] for k in keys] for row in resumed.history] == [[row[k] for k in keys] for row in full.history]
+    a, b = (load_checkpoint(tmp_path / run / "checkpoints" / "last.pt")["model"] for run in ("full", "cut"))
+    assert any("target_qvalue_network_params" in k for k in a)
+    assert all(torch.equal(a[k], b[k]) for k in a)

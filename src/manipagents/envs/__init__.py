@@ -10,9 +10,9 @@
   demonstrations as LeRobot datasets.
 
 Importing this package selects MuJoCo's EGL backend for offscreen rendering when
-``MUJOCO_GL`` is unset and there is no display (it must happen before ``mujoco`` is
-first imported). The TorchRL parts are imported on first use, so the gymnasium tasks and
-the demonstrators work without loading torch.
+``MUJOCO_GL`` is unset and there is no display (this must happen before ``mujoco`` is
+first imported; the tasks also switch to EGL by themselves when they first render
+headless).
 """
 
 import os
@@ -26,6 +26,7 @@ import gymnasium  # noqa: E402
 from manipagents.envs.base import ManipulationEnv  # noqa: E402
 from manipagents.envs.registry import GYM_IDS, TASKS, default_horizon, resolve_task  # noqa: E402
 from manipagents.envs.tasks import Lift, NutAssemblySquare, PickPlaceCan, Stack  # noqa: E402
+from manipagents.envs.torchrl_env import ManipulationTorchEnv, make_env, reset_to_state  # noqa: E402
 
 __all__ = [
     "ManipulationEnv",
@@ -49,17 +50,3 @@ for _name, _cls in TASKS.items():
             entry_point=f"{_cls.__module__}:{_cls.__name__}",
             max_episode_steps=_cls.default_horizon,
         )
-
-_LAZY = {
-    "make_env": "manipagents.envs.torchrl_env",
-    "reset_to_state": "manipagents.envs.torchrl_env",
-    "ManipulationTorchEnv": "manipagents.envs.torchrl_env",
-}
-
-
-def __getattr__(name: str):
-    if name in _LAZY:
-        import importlib
-
-        return getattr(importlib.import_module(_LAZY[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -49,7 +49,7 @@ __all__ = ["collect_dataset", "add_collect_arguments", "run_collect", "plan_epis
 RECIPES = ("ph", "better", "okay", "worse", "mh", "paired", "mg")
 MG_LENGTH = 150
 MG_CHECKPOINTS = {"Lift": 5, "PickPlaceCan": 13}
-MG_TOP_COMPETENCE = 0.85
+MG_TOP_COMPETENCE = 0.75
 MAX_REDOS = 20
 FPS = 20
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
@@ -365,10 +365,12 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     return parser
 
 
-def run_collect(args: argparse.Namespace) -> Path:
-    """Run ``manipagents collect`` from parsed arguments; returns the dataset folder."""
-    return collect_dataset(
+def run_collect(args: argparse.Namespace) -> int:
+    """Run ``manipagents collect`` from parsed arguments; prints the dataset folder, returns 0."""
+    root = collect_dataset(
         args.task, args.profile, args.episodes, args.obs, args.out, workers=args.workers, seed=args.seed,
         image_mode=args.image_mode, show_progress=not args.no_progress, image_size=args.image_size,
         overwrite=args.overwrite,
     )
+    print(f"wrote {root}")
+    return 0

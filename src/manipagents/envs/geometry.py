@@ -11,6 +11,7 @@ import numpy as np
 
 __all__ = [
     "wxyz_to_xyzw",
+    "xyzw_to_wxyz",
     "quat_mul",
     "quat_conj",
     "quat_to_mat",
@@ -25,6 +26,11 @@ __all__ = [
 def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
     """Reorder a MuJoCo quaternion ``(w, x, y, z)`` into ``(x, y, z, w)``."""
     return np.asarray(q)[..., [1, 2, 3, 0]]
+
+
+def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
+    """Reorder an observation quaternion ``(x, y, z, w)`` into MuJoCo's ``(w, x, y, z)``."""
+    return np.asarray(q, dtype=np.float64)[..., [3, 0, 1, 2]]
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

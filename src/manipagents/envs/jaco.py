@@ -43,7 +43,7 @@ from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import Compose, DMControlWrapper, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
 
 from manipagents.envs.demonstrators.profiles import OperatorProfile
-from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_rotvec, wxyz_to_xyzw, yaw_of, yaw_quat
+from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_rotvec, wxyz_to_xyzw, xyzw_to_wxyz, yaw_of, yaw_quat
 from manipagents.envs.rewards import LIFT_STAGES, STACK_STAGES, StagedReward
 
 __all__ = ["JacoEnv", "JacoDemonstrator", "make_jaco_env", "JACO_TASKS"]
@@ -348,7 +348,7 @@ class JacoDemonstrator:
 
     def _targets(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float]:
         obj = np.asarray(obs["object"], dtype=np.float64)
-        brick, brick_quat = obj[:3], obj[[6, 3, 4, 5]]
+        brick, brick_quat = obj[:3], xyzw_to_wxyz(obj[3:7])
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
         if self._yaw is None:
             self._yaw = yaw_of(brick_quat)
@@ -387,7 +387,7 @@ class JacoDemonstrator:
             v *= max_speed / speed
         # hand pointing down (pinch site z axis along -z), fingers across the brick's short side
         desired = quat_mul(yaw_quat(yaw), np.array([0.0, 1.0, 0.0, 0.0]))
-        current = np.asarray(obs["robot0_eef_quat"], dtype=np.float64)[[3, 0, 1, 2]]
+        current = xyzw_to_wxyz(obs["robot0_eef_quat"])
         w = 2.0 * quat_to_rotvec(_closest(quat_mul(desired, quat_conj(current)), np.pi))
         jac = self._jacobian(obs)
         twist = np.concatenate([v, w])

@@ -18,7 +18,7 @@ import numpy as np
 from manipagents.envs.base import HAND_DOWN, POS_SCALE, ROT_SCALE
 from manipagents.envs.demonstrators.profiles import OperatorProfile
 from manipagents.envs.demonstrators.scripts import Phase, TaskScript
-from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_mat, quat_to_rotvec, yaw_of, yaw_quat
+from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_mat, quat_to_rotvec, xyzw_to_wxyz, yaw_of, yaw_quat
 
 __all__ = ["ScriptedOperator"]
 
@@ -59,7 +59,7 @@ class ScriptedOperator:
         self.attempts = 0
         self._noise = np.zeros(3)
         self._gripper = -1.0
-        self._yaw = yaw_of(_wxyz(obs["robot0_eef_quat"]))
+        self._yaw = yaw_of(xyzw_to_wxyz(obs["robot0_eef_quat"]))
         self._start_attempt(obs)
 
     def _start_attempt(self, obs: Obs) -> None:
@@ -115,17 +115,17 @@ class ScriptedOperator:
     # ------------------------------------------------------------------ acting
     def act(self, obs: Obs) -> np.ndarray:
         """The next 7-D action (float32, in ``[-1, 1]``)."""
-        self._yaw = yaw_of(_wxyz(obs["robot0_eef_quat"]))
+        self._yaw = yaw_of(xyzw_to_wxyz(obs["robot0_eef_quat"]))
         if self.done:
             return self._action(obs, None, self._gripper)
         phase = self._phases[self._phase_index]
-        if self._pause_left > 0:
+        if self._pause_left > 0:  # hesitating: hold still, the gripper as it was
             self._pause_left -= 1
-            return self._action(obs, None, self._last_gripper(phase))
+            return self._action(obs, None, self._gripper)
         goal = phase.target(obs)
         self._check(obs, phase, goal)
         if self._phases[self._phase_index] is not phase or self.done:
-            return self._action(obs, None, self._last_gripper(phase))
+            return self._action(obs, None, self._gripper)
         if phase.yaw is not None:
             self._grasp_yaw = phase.yaw(obs)
         target = goal.copy()
@@ -134,9 +134,6 @@ class ScriptedOperator:
             target[2] = max(target[2], eef[2])  # line up before going down
         self._gripper = phase.gripper
         return self._action(obs, target, phase.gripper, fast=phase.fast)
-
-    def _last_gripper(self, phase: Phase) -> float:
-        return phase.gripper if phase.name != "close" else 1.0
 
     def _check(self, obs: Obs, phase: Phase, target: np.ndarray) -> None:
         """Advance the phase machine: reached, held long enough, dropped, stuck."""
@@ -191,7 +188,7 @@ class ScriptedOperator:
     def _offset_in_hand(self, obs: Obs) -> np.ndarray:
         """Object position relative to the end effector, in the hand frame."""
         offset = self.script.object_pos(obs) - np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
-        return quat_to_mat(_wxyz(obs["robot0_eef_quat"])).T @ offset
+        return quat_to_mat(xyzw_to_wxyz(obs["robot0_eef_quat"])).T @ offset
 
     def _action(self, obs: Obs, target: np.ndarray | None, gripper: float, *, fast: bool = False) -> np.ndarray:
         p = self.profile
@@ -213,7 +210,7 @@ class ScriptedOperator:
             action[:3] += self._noise
         yaw = self._grasp_yaw if self._grasp_yaw is not None else self._yaw
         desired = quat_mul(yaw_quat(yaw), HAND_DOWN)
-        error = quat_to_rotvec(quat_mul(desired, quat_conj(_wxyz(obs["robot0_eef_quat"]))))
+        error = quat_to_rotvec(quat_mul(desired, quat_conj(xyzw_to_wxyz(obs["robot0_eef_quat"]))))
         rot = _ROT_GAIN * error
         norm = float(np.linalg.norm(rot))
         if norm > _MAX_ROT_STEP:
@@ -221,7 +218,3 @@ class ScriptedOperator:
         action[3:6] = rot / ROT_SCALE
         action[6] = gripper
         return np.clip(action, -1.0, 1.0).astype(np.float32)
-
-
-def _wxyz(q_xyzw: np.ndarray) -> np.ndarray:
-    return np.asarray(q_xyzw, dtype=np.float64)[[3, 0, 1, 2]]

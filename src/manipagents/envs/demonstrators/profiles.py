@@ -75,7 +75,7 @@ PROFILES: dict[str, OperatorProfile] = {
         hesitation=0.2, hesitation_growth=0.2, pause=(4, 12), settle=6, slowdown=0.85,
     ),
     "worse": OperatorProfile(
-        "worse", speed=0.0055, gain=0.3, noise=0.55, aim_error=0.005, early_close=0.2,
+        "worse", speed=0.0045, gain=0.3, noise=0.55, aim_error=0.005, early_close=0.2,
         hesitation=0.3, hesitation_growth=0.25, pause=(6, 18), settle=8, slowdown=0.8,
     ),
 }
@@ -100,8 +100,7 @@ def operator_style(profile: OperatorProfile, operator: int) -> OperatorProfile:
 
     robomimic's MH data come from two operators per quality. Each operator index gets a
     fixed, reproducible variation of speed (+-15%), approach height (+-2 cm) and
-    hesitation (x0.7..1.3); operator 0 of a quality... is still a variation, so that
-    operators of one quality differ (multimodal data).
+    hesitation (x0.7..1.3), so that operators of one quality differ (multimodal data).
     """
     rng = np.random.default_rng([operator, sum(map(ord, profile.name))])
     return dataclasses.replace(

@@ -15,17 +15,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from manipagents.envs.geometry import quat_to_mat, yaw_of
+from manipagents.envs.geometry import quat_to_mat, xyzw_to_wxyz, yaw_of
 from manipagents.envs.tasks import Lift, NutAssemblySquare, PickPlaceCan, Stack
 
 __all__ = ["Grasp", "Phase", "TaskScript", "LiftScript", "CanScript", "SquareScript", "StackScript", "SCRIPTS"]
 
 Obs = Mapping[str, np.ndarray]
 TABLE = Lift.table_height
-
-
-def _wxyz(q_xyzw: np.ndarray) -> np.ndarray:
-    return np.asarray(q_xyzw, dtype=np.float64)[[3, 0, 1, 2]]
 
 
 @dataclass(frozen=True)
@@ -113,7 +109,7 @@ class LiftScript(TaskScript):
     """Pinch the cube at its centre, aligned with its faces, and raise it 10 cm."""
 
     def grasp(self, obs: Obs) -> Grasp:
-        return Grasp(self.object_pos(obs), yaw_of(_wxyz(obs["object"][3:7])))
+        return Grasp(self.object_pos(obs), yaw_of(xyzw_to_wxyz(obs["object"][3:7])))
 
     def carry(self) -> list[Phase]:
         height = TABLE + Lift.cube_half_size + 0.1
@@ -139,7 +135,7 @@ class CanScript(TaskScript):
 
     def grasp(self, obs: Obs) -> Grasp:
         pos = self.object_pos(obs)
-        axis = quat_to_mat(_wxyz(obs["object"][3:7]))[:, 2]
+        axis = quat_to_mat(xyzw_to_wxyz(obs["object"][3:7]))[:, 2]
         if abs(axis[2]) > 0.7:
             return Grasp(pos + np.array([0.0, 0.0, 0.03]), 0.0, None)
         return Grasp(pos, float(np.arctan2(axis[1], axis[0])), np.pi)
@@ -176,7 +172,7 @@ class SquareScript(TaskScript):
     carry_height = TABLE + NutAssemblySquare.peg_height + 0.035
 
     def grasp(self, obs: Obs) -> Grasp:
-        quat = _wxyz(obs["object"][3:7])
+        quat = xyzw_to_wxyz(obs["object"][3:7])
         handle = self.object_pos(obs) + quat_to_mat(quat) @ np.array(
             [NutAssemblySquare.handle_offset, 0.0, 0.0]
         )
@@ -193,8 +189,8 @@ class SquareScript(TaskScript):
 
         def square_to_peg(obs: Obs) -> float:
             """Hand yaw that turns the nut's square hole parallel to the peg's faces."""
-            misalignment = (yaw_of(_wxyz(obs["object"][3:7])) + np.pi / 4) % (np.pi / 2) - np.pi / 4
-            return yaw_of(_wxyz(obs["robot0_eef_quat"])) - misalignment
+            misalignment = (yaw_of(xyzw_to_wxyz(obs["object"][3:7])) + np.pi / 4) % (np.pi / 2) - np.pi / 4
+            return yaw_of(xyzw_to_wxyz(obs["robot0_eef_quat"])) - misalignment
 
         return [
             Phase("lift", lift, tolerance=0.015),
@@ -219,7 +215,7 @@ class StackScript(TaskScript):
     """Pinch cube A, lift it over cube B, set it down on B's top face and let go."""
 
     def grasp(self, obs: Obs) -> Grasp:
-        return Grasp(self.object_pos(obs), yaw_of(_wxyz(obs["object"][3:7])))
+        return Grasp(self.object_pos(obs), yaw_of(xyzw_to_wxyz(obs["object"][3:7])))
 
     @staticmethod
     def _cube_b(obs: Obs) -> np.ndarray:

@@ -1,0 +1,101 @@
+"""Train BC-RNN-GMM on scripted Lift demonstrations and evaluate it in simulation.
+
+BC-RNN (robomimic App. C.1, Table 8) clones the demonstrators' actions with a 2-layer
+LSTM unrolled over windows of 10 steps and a 5-mode GMM head; at rollout time the
+LSTM's state is refreshed every 10 steps and actions come from the low-noise GMM
+(App. J).
+
+    python examples/train_bc_rnn.py                  # a few minutes on a laptop CPU
+    python examples/train_bc_rnn.py --epochs 2000 --steps-per-epoch 100 --eval-every 50 --rollouts 50
+    python examples/train_bc_rnn.py --dataset PATH --preset mh --precision bf16
+
+With no ``--dataset``, a proficient-operator (``ph``) low-dim Lift dataset is generated
+by the scripted demonstrators, or reused from the cache (``$MANIPAGENTS_CACHE``).
+Training follows the ``bc_rnn/low_dim/<preset>`` preset on a CPU-sized budget (fewer
+epochs; a smaller LSTM unless ``--hidden 400``; a higher learning rate to make up for
+the short schedule), evaluates rollouts as it goes and ends with the table of the
+best-success, lowest-validation-loss and last checkpoints (robomimic Sec. 4.5). The
+run folder holds the checkpoints, CSV logs, the learning curves and, when MuJoCo can
+render offscreen, rollout videos.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+
+from manipagents.data.cache import resolve_cache_dir
+from manipagents.envs import make_env
+from manipagents.envs.collect import collect_dataset
+from manipagents.trainers import apply_overrides, get_preset, train
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--epochs", type=int, default=40, help="training epochs (paper: 2000)")
+    parser.add_argument("--steps-per-epoch", type=int, default=50, help="gradient steps per epoch (paper: 100)")
+    parser.add_argument("--eval-every", type=int, default=10, help="epochs between rollout evaluations (paper: 50)")
+    parser.add_argument("--rollouts", type=int, default=20, help="rollouts per evaluation (paper: 50)")
+    parser.add_argument("--hidden", type=int, default=128, help="LSTM hidden units (Table 8: 400)")
+    parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (Table 8: 1e-4)")
+    parser.add_argument("--batch-size", type=int, default=64, help="windows per batch (paper: 100)")
+    parser.add_argument("--horizon", type=int, default=120, help="rollout horizon (Table 5: 400)")
+    parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="bf16: LSTM in bfloat16 autocast")
+    parser.add_argument("--preset", default="ph", choices=("ph", "mh", "mg"), help="Table 8 column")
+    parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes of the generated dataset")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
+    return parser.parse_args()
+
+
+def demonstrations(profile: str, episodes: int, seed: int) -> Path:
+    """The scripted Lift dataset of ``profile``, collected once and then reused from the cache."""
+    path = resolve_cache_dir(None) / "demonstrations" / f"Lift-{profile}-low_dim-{episodes}ep-seed{seed}"
+    if not (path / "meta" / "info.json").is_file():
+        collect_dataset("Lift", profile, episodes, "low_dim", path, workers=2, seed=seed, overwrite=True)
+    return path
+
+
+def can_render() -> bool:
+    """Whether MuJoCo renders offscreen here (for rollout videos)."""
+    try:
+        make_env("Lift", obs_mode="all", image_size=32).reset()
+        return True
+    except RuntimeError as error:
+        print(f"no rollout video: {error}")
+        return False
+
+
+def main() -> None:
+    args = parse_args()
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+    dataset = args.dataset or demonstrations(args.preset, args.episodes, args.seed)
+    config = apply_overrides(
+        get_preset(f"bc_rnn/low_dim/{args.preset}"),
+        [
+            f"dataset={dataset}",
+            f"seed={args.seed}",
+            f"output_dir={args.out}",
+            f"train.num_epochs={args.epochs}",
+            f"train.steps_per_epoch={args.steps_per_epoch}",
+            f"train.batch_size={args.batch_size}",
+            f"train.precision={args.precision}",
+            f"algo.lr={args.lr}",
+            f"algo.rnn.hidden_size={args.hidden}",
+            f"eval.every_epochs={args.eval_every}",
+            f"eval.rollouts={args.rollouts}",
+            f"eval.num_envs={min(args.rollouts, 10)}",
+            f"eval.horizon={args.horizon}",
+            f"eval.video={can_render()}",
+        ],
+    )
+    result = train(config)  # prints the three checkpoints side by side at the end
+    print(f"\nrun folder: {result.run_dir}")
+    print(f"learning curves: {result.run_dir / 'learning_curves.png'}")
+
+
+if __name__ == "__main__":
+    main()
