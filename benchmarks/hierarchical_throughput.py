@@ -94,6 +94,10 @@ def robomimic_step(algorithm: str, batch_size: int, seq_len: int) -> Callable[[]
             subgoal_groups = [config.observation.value_planner.planner.modalities.subgoal]
         for group in [g.modalities.obs for g in obs_groups] + subgoal_groups:
             group.low_dim, group.rgb = list(LOW_DIM), []
+        # robomimic 0.3.0 writes the actor's goal keys to obs_config.actor["goal"] instead of
+        # ["modalities"]["goal"], so its HBC/IRIS actor silently ignores the subgoal; declare
+        # them where the actor reads them, for the goal-conditioned actor of the paper (App. C.1)
+        config.observation.actor.modalities.goal.low_dim = list(LOW_DIM)
         config.train.seq_length = seq_len
         config.train.batch_size = batch_size
         algo.actor.optim_params.policy.learning_rate.initial = 1e-3

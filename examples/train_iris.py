@@ -22,12 +22,18 @@ import argparse
 import importlib.util
 from pathlib import Path
 
-import torch
-
 from manipagents.data.cache import resolve_cache_dir
-from manipagents.envs import make_env
 from manipagents.envs.collect import collect_dataset
-from manipagents.trainers import apply_overrides, get_preset, train
+from manipagents.trainers import (
+    apply_overrides,
+    get_preset,
+    load_policy,
+    record_video,
+    rollout_horizon,
+    train,
+    write_video,
+)
+from manipagents.trainers.offline import make_eval_env
 
 
 def parse_args() -> argparse.Namespace:
@@ -40,6 +46,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
     parser.add_argument("--env", help="evaluation task (default: the dataset's)")
     parser.add_argument("--episodes", type=int, default=60, help="episodes of the generated dataset")
+    parser.add_argument("--horizon", type=int, help="rollout length (default: robomimic Table 5)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
     return parser.parse_args()
@@ -53,18 +60,24 @@ def demonstrations(profile: str, episodes: int, seed: int) -> Path:
     return path
 
 
-def can_render(env: str | None) -> bool:
+def rollout_video(run: Path) -> Path | None:
+    """An mp4 of one rollout of the best-success checkpoint, when MuJoCo can render offscreen."""
+    best = load_policy(run / "checkpoints" / "best_success.pt")
+    config = best.config
+    env = make_eval_env(config, best.parts, num_envs=1, obs_mode="all", seed=config.seed, image_size=256)
+    horizon = config.eval.horizon or rollout_horizon(config.env, config.dataset_type)
     try:
-        make_env(env or "Lift", obs_mode="all", image_size=32).reset()
-        return True
-    except RuntimeError as error:
+        frames = record_video(env, best.policy, max_steps=horizon, frame_key=("observation", "images", "agentview"))
+    except RuntimeError as error:  # no offscreen OpenGL
         print(f"no rollout video: {error}")
-        return False
+        return None
+    finally:
+        env.close()
+    return write_video(run / "videos" / f"best_success_epoch_{best.epoch:05d}.mp4", frames)
 
 
 def main() -> None:
     args = parse_args()
-    torch.set_num_threads(min(2, torch.get_num_threads()))
     dataset = args.dataset or demonstrations(args.preset, args.episodes, args.seed)
     overrides = [
         f"dataset={dataset}",
@@ -75,11 +88,10 @@ def main() -> None:
         f"eval.every_epochs={args.eval_every}",
         f"eval.rollouts={args.rollouts}",
         f"eval.num_envs={min(args.rollouts, 10)}",
-        f"eval.video={can_render(args.env)}",
         f"logging.backend={'tensorboard' if importlib.util.find_spec('tensorboard') else 'csv'}",
     ]
-    if args.env:
-        overrides.append(f"env={args.env}")
+    overrides += [f"env={args.env}"] if args.env else []
+    overrides += [f"eval.horizon={args.horizon}"] if args.horizon else []
     config = apply_overrides(get_preset(f"iris/low_dim/{args.preset}"), overrides)
     result = train(config)
 
@@ -87,9 +99,9 @@ def main() -> None:
     print(f"\ncheckpoints:     {run / 'checkpoints'}")
     print(f"logs:            {run / 'logs'}")
     print(f"learning curves: {run / 'learning_curves.png'}")
-    videos = sorted((run / "videos").glob("*.mp4"))
-    if videos:
-        print(f"rollout videos:  {run / 'videos'} (latest: {videos[-1].name})")
+    video = rollout_video(run)
+    if video is not None:
+        print(f"rollout video:   {video}")
 
 
 if __name__ == "__main__":

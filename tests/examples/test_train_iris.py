@@ -17,9 +17,9 @@ def test_train_iris_generates_a_dataset_trains_evaluates_and_reports(tmp_path):
     env = {**os.environ, "MANIPAGENTS_CACHE": str(tmp_path / "cache")}
     command = [
         sys.executable, str(EXAMPLE), "--epochs", "1", "--steps-per-epoch", "5", "--eval-every", "1",
-        "--rollouts", "1", "--episodes", "12", "--out", str(tmp_path / "runs"),
+        "--rollouts", "1", "--horizon", "40", "--episodes", "12", "--out", str(tmp_path / "runs"),
     ]
-    result = subprocess.run(command, env=env, capture_output=True, text=True, timeout=900)
+    result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     for row in ("best success", "lowest valid loss", "last"):
         assert row in result.stdout
@@ -27,7 +27,7 @@ def test_train_iris_generates_a_dataset_trains_evaluates_and_reports(tmp_path):
     assert (run / "checkpoints" / "last.pt").is_file()
     assert (run / "learning_curves.png").is_file()
     assert any((run / "logs").rglob("*.csv"))
-    assert any((run / "videos").glob("*.mp4")) or "no rollout video" in result.stdout
+    assert any((run / "videos").glob("best_success_epoch_*.mp4")) or "no rollout video" in result.stdout
     assert f"checkpoints:     {run / 'checkpoints'}" in result.stdout
     (dataset,) = (tmp_path / "cache" / "demonstrations").iterdir()
     assert dataset.name == "Lift-mh-low_dim-12ep-seed0" and (dataset / "meta" / "info.json").is_file()

@@ -15,7 +15,9 @@ Dataset recipes (robomimic App. B.1):
 
 Human-like recipes keep successful demonstrations only, as robomimic's human datasets
 do: a failed rollout is redone from a new initial state (``info["attempt"]`` counts the
-redos). Every recipe gets ``20_percent`` / ``50_percent`` filter keys, sampled uniformly
+redos). Each episode's ``info`` records ``profile``, ``operator`` (its group),
+``success`` (the task succeeded at some step), ``length``, ``seed`` (of the initial
+state) and ``attempt``, plus ``competence`` (mg) or ``pair`` (paired). Every recipe gets ``20_percent`` / ``50_percent`` filter keys, sampled uniformly
 within each operator (pairs kept together), and a 90/10 train/valid split stratified the
 same way. Per-episode seeds derive from the master seed and the episode index, so the
 same seed gives the same dataset whatever the number of workers.

@@ -32,9 +32,11 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
+from torchrl.modules import set_recurrent_mode
 
 from manipagents.modules.encoders import ObservationEncoder
 from manipagents.modules.heads import _mlp, set_low_noise_eval
+from manipagents.modules.recurrent import RecurrentCore
 
 __all__ = [
     "ActionSampler",
@@ -242,9 +244,17 @@ class ActionSampler(Protocol):
 class PolicySampler(nn.Module):
     """Candidate actions drawn from a stochastic actor's distribution (robomimic Table 19: GMM sampler).
 
+    A recurrent actor (e.g. BC-RNN's) takes one step from the recurrent state held in
+    the condition (a rollout carries it, see
+    :class:`~manipagents.modules.RNNHorizonPolicy`) and writes its next state to
+    :attr:`out_keys` there, so that a rollout policy ranking its samples keeps the
+    actor's memory; without a stored state every state is scored from a zero state, as
+    at the first step of an episode (the ``s'`` of a transition batch). A missing
+    ``"is_init"`` counts as an episode start.
+
     Args:
         actor: a probabilistic TensorDict actor with ``get_dist(td)``, e.g.
-            ``make_actor(obs_shapes, 7, head="gmm")``.
+            ``make_actor(obs_shapes, 7, head="gmm")`` (feed-forward or recurrent).
 
     Examples:
         >>> import torch
@@ -254,16 +264,31 @@ class PolicySampler(nn.Module):
         >>> obs = TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])
         >>> sampler.sample(obs, 10).shape
         torch.Size([4, 10, 2])
+        >>> rnn = PolicySampler(make_actor({("observation", "state"): (3,)}, 2, mlp_dims=(),
+        ...                                rnn={"hidden_size": 8, "num_layers": 1}))
+        >>> rnn.sample(obs, 10).shape  # no stored state: one step from zero
+        torch.Size([4, 10, 2])
+        >>> rnn.out_keys
+        [('next', 'recurrent_state_h'), ('next', 'recurrent_state_c')]
     """
 
     def __init__(self, actor: TensorDictModuleBase) -> None:
         super().__init__()
         self.actor = actor
         self.in_keys: list[NestedKey] = list(actor.in_keys)
+        cores = [m for m in actor.modules() if isinstance(m, RecurrentCore)]
+        self.out_keys: list[NestedKey] = [key for core in cores for key in core.out_keys[1:]]
+        self._state_keys = [key[1:] if len(key) > 2 else key[1] for key in self.out_keys]
 
     def distribution(self, condition: TensorDictBase) -> torch.distributions.Distribution:
-        with set_exploration_type(ExplorationType.RANDOM):
-            return self.actor.get_dist(condition.select(*self.in_keys))
+        inputs = condition.select(*self.in_keys, strict=False)
+        if self.out_keys and "is_init" not in inputs.keys():
+            inputs.set("is_init", torch.ones(*inputs.shape, 1, dtype=torch.bool, device=inputs.device))
+        with set_exploration_type(ExplorationType.RANDOM), set_recurrent_mode(False):
+            dist = self.actor.get_dist(inputs)
+        if self.out_keys and all(key in condition.keys(True) for key in self._state_keys):
+            condition.update(inputs.select(*self.out_keys))
+        return dist
 
     def log_prob(self, condition: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
         """``log pi(a | s)``, ``[*B]``, under the trained distribution (low-noise evaluation off)."""
@@ -279,7 +304,10 @@ class ArgmaxQPolicy(TensorDictModuleBase):
 
     The candidates ``a_i`` are drawn from ``sampler`` at the current state and, when a
     ``perturbation`` actor is given, perturbed by it; ``Q_1`` is critic 0 of the ensemble
-    (robomimic ``BCQ._get_best_value``). Writes ``action_key``; runs without gradients.
+    (robomimic ``BCQ._get_best_value``). Writes ``action_key`` (and, for a recurrent
+    :class:`PolicySampler`, the actor's next state: wrap the policy in
+    :class:`~manipagents.modules.RNNHorizonPolicy` to roll a BC-RNN out this way); runs
+    without gradients.
 
     Args:
         sampler: proposes candidates (:class:`~manipagents.modules.vae.VAE`, :class:`PolicySampler`).
@@ -321,7 +349,7 @@ class ArgmaxQPolicy(TensorDictModuleBase):
                 if key not in in_keys:
                     in_keys.append(key)
         self.in_keys = in_keys
-        self.out_keys = [action_key]
+        self.out_keys = [action_key, *getattr(sampler, "out_keys", [])]
 
     @torch.no_grad()
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
