@@ -20,5 +20,5 @@ def test_console_script_lists_its_subcommands():
     out = subprocess.run(
         [sys.executable, "-m", "manipagents.cli", "--help"], capture_output=True, text=True, check=True
     )
-    for command in ("info", "convert"):
+    for command in ("info", "convert", "collect", "train"):
         assert command in out.stdout

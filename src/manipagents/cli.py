@@ -73,22 +73,18 @@ def build_parser() -> argparse.ArgumentParser:
     robomimic.add_argument("--image-mode", choices=("video", "image"), default="video")
     robomimic.set_defaults(func=_convert)
 
-    _add_optional(sub, "collect", "manipagents.envs.collect", "add_collect_arguments", "run_collect",
+    _mount(sub, "collect", "manipagents.envs.collect", "add_collect_arguments", "run_collect",
                   "collect a dataset with the scripted demonstrators")
-    _add_optional(sub, "train", "manipagents.trainers.cli", "add_train_arguments", "run_train",
+    _mount(sub, "train", "manipagents.trainers.cli", "add_train_arguments", "run_train",
                   "train an agent on a dataset (config or preset, key=value overrides)")
     return parser
 
 
-def _add_optional(sub, name: str, module: str, add: str, run: str, help: str) -> None:
+def _mount(sub, name: str, module: str, add: str, run: str, help: str) -> None:
+    """Add subcommand ``name`` whose arguments and action live in ``module``."""
     import importlib
 
-    try:
-        mod = importlib.import_module(module)
-    except ModuleNotFoundError as error:
-        if error.name != module:
-            raise
-        return
+    mod = importlib.import_module(module)
     parser = sub.add_parser(name, help=help)
     getattr(mod, add)(parser)
     parser.set_defaults(func=getattr(mod, run))

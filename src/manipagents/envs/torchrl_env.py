@@ -29,6 +29,7 @@ from torchrl.envs import (
 
 from manipagents.envs.base import ManipulationEnv
 from manipagents.envs.registry import TASKS, default_horizon, resolve_task
+from manipagents.envs.transforms.domain_randomization import DomainRandomizationConfig, DomainRandomizer
 
 __all__ = ["ManipulationTorchEnv", "make_env", "reset_to_state"]
 
@@ -47,6 +48,10 @@ class ManipulationTorchEnv(EnvBase):
     Args:
         task: task name (see :func:`~manipagents.envs.registry.resolve_task`).
         device: device of the output tensors.
+        domain_randomization: a :class:`~manipagents.envs.transforms.DomainRandomizationConfig`
+            to re-sample colours, lights, camera pose and dynamics before every reset
+            (Zhu et al. App. B); it runs in the process that owns the model, so it works
+            in ``ParallelEnv`` workers and is seeded by :meth:`set_seed`.
         **task_kwargs: forwarded to the task class (``obs_mode``, ``reward``,
             ``image_size``, ``extra_obs``, ``terminate_on_success``...).
 
@@ -63,11 +68,23 @@ class ManipulationTorchEnv(EnvBase):
         torch.Size([3, 10])
     """
 
-    def __init__(self, task: str, *, device: str | torch.device = "cpu", **task_kwargs: Any) -> None:
+    def __init__(
+        self,
+        task: str,
+        *,
+        device: str | torch.device = "cpu",
+        domain_randomization: DomainRandomizationConfig | None = None,
+        **task_kwargs: Any,
+    ) -> None:
         super().__init__(device=device, batch_size=torch.Size([]))
         self.task_name = resolve_task(task)
         self.task_kwargs = dict(task_kwargs)
         self._env: ManipulationEnv = TASKS[self.task_name](**task_kwargs)
+        self._randomizer = (
+            None
+            if domain_randomization is None
+            else DomainRandomizer(self._env.model, self._env.data, domain_randomization)
+        )
         self._keys = {name: _obs_key(name) for name in self._env.observation_space}
         self._reset_clusters: list[np.ndarray] = []
         self._random_reset_prob = 1.0
@@ -142,6 +159,8 @@ class ManipulationTorchEnv(EnvBase):
             cluster = self._reset_clusters[rng.integers(len(self._reset_clusters))]
             state = cluster[rng.integers(len(cluster))]
         options = None if state is None else {"state": _as_numpy(state)}
+        if self._randomizer is not None:
+            self._randomizer.randomize()
         obs, info = self._env.reset(options=options)
         out = self._output(obs, info)
         false = torch.zeros(1, dtype=torch.bool)
@@ -151,6 +170,8 @@ class ManipulationTorchEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         self._env.reset(seed=seed)
         self._curriculum_rng = np.random.default_rng(seed)
+        if self._randomizer is not None:
+            self._randomizer.seed(seed)
 
     def set_reset_states(
         self, clusters: Sequence[np.ndarray] | None, random_reset_prob: float = 0.0
