@@ -97,7 +97,7 @@ def lerobot_dataset(root: Path, keys: list[str], seq_len: int, fps: int):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     deltas = {k: [i / fps for i in range(seq_len)] for k in keys}
-    return LeRobotDataset("local/bench", root=root, delta_timestamps=deltas)
+    return LeRobotDataset("local/bench", root=root, delta_timestamps=deltas, video_backend="pyav")
 
 
 def robomimic_dataset(path: Path, seq_len: int, images: bool):

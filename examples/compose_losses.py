@@ -30,7 +30,6 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
-from torch import nn
 from torchrl.modules import MLP
 from torchrl.objectives import SoftUpdate
 
@@ -86,10 +85,12 @@ def main() -> None:
 
     # 2. A shared encoder: observations -> "features", read by the actor and the critics.
     observation_encoder = ObservationEncoder(obs_shapes)
-    encoder = TensorDictModule(
-        nn.Sequential(observation_encoder, MLP(out_features=64, num_cells=[256], activate_last_layer=True)),
-        in_keys=observation_encoder.in_keys,
-        out_keys=["features"],
+    encoder = TensorDictSequential(
+        TensorDictModule(observation_encoder, in_keys=observation_encoder.in_keys, out_keys=["observation_vector"]),
+        TensorDictModule(
+            MLP(out_features=64, num_cells=[256], activate_last_layer=True), in_keys=["observation_vector"],
+            out_keys=["features"],
+        ),
     )
     features = {"features": (64,)}
 

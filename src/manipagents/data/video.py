@@ -45,17 +45,17 @@ def decode_at_timestamps(
     fmt = _GRAY.get(shape[-1], "rgb24")
     j, prev = 0, None
 
-    def assign(frames: list[tuple[float, object]]) -> None:
+    def assign(candidates: list[tuple[float, np.ndarray]]) -> None:
         nonlocal j
         q = queries[order[j]]
-        t, frame = min(frames, key=lambda tf: abs(tf[0] - q))
+        t, frame = min(candidates, key=lambda tf: abs(tf[0] - q))
         if not abs(t - q) < tolerance_s:
-            times = ", ".join(f"{tf[0]:.6f}" for tf in frames)
+            times = ", ".join(f"{tf[0]:.6f}" for tf in candidates)
             raise DatasetError(
                 f"{path}: no video frame within {tolerance_s} s of timestamp {q:.6f} "
                 f"({where(int(order[j]))}); nearest decoded frames are at {times} s"
             )
-        write(int(order[j]), _to_array(frame, fmt, shape, path))
+        write(int(order[j]), frame)
         j += 1
 
     try:
@@ -63,15 +63,22 @@ def decode_at_timestamps(
             if not container.streams.video:
                 raise DatasetError(f"{path}: the file has no video stream")
             stream = container.streams.video[0]
-            stream.thread_type = "AUTO"
-            for frame in container.decode(stream):
-                if j == len(order):
-                    break
-                t = float(frame.time if frame.time is not None else frame.pts * stream.time_base)
-                cur = (t, frame)
-                while j < len(order) and queries[order[j]] <= t:
-                    assign([cur] if prev is None else [prev, cur])
-                prev = cur
+            # One decoding thread: FFmpeg worker threads calling a Python log callback
+            # (installed e.g. by torchvision) can deadlock against the GIL, and small
+            # frames gain nothing from threads.
+            stream.codec_context.thread_count = 1
+            frames = container.decode(stream)
+            try:
+                for frame in frames:
+                    if j == len(order):
+                        break
+                    t = float(frame.time if frame.time is not None else frame.pts * stream.time_base)
+                    cur = (t, _to_array(frame, fmt, shape, path))
+                    while j < len(order) and queries[order[j]] <= t:
+                        assign([cur] if prev is None else [prev, cur])
+                    prev = cur
+            finally:
+                frames.close()
     except av.error.FFmpegError as err:
         raise DatasetError(f"{path}: cannot decode video: {err}") from None
     if j < len(order):
