@@ -1,7 +1,10 @@
 """Package-level contracts: light imports and a working console script."""
 
+import os
 import subprocess
 import sys
+
+import numpy as np
 
 
 def _modules_after(statement: str) -> set[str]:
@@ -11,9 +14,13 @@ def _modules_after(statement: str) -> set[str]:
 
 
 def test_importing_the_data_layer_does_not_import_lerobot_or_simulators():
+    # torchrl.data itself imports mujoco when it is installed; count only what we add
+    baseline = _modules_after("import torch, torchrl, torchrl.data")
     loaded = _modules_after("import manipagents, manipagents.data")
-    for heavy in ("lerobot", "mujoco", "dm_control", "datasets", "robomimic"):
-        assert heavy not in loaded, f"import manipagents.data imported {heavy}"
+    assert "lerobot" not in loaded
+    added = {name.split(".")[0] for name in loaded - baseline}
+    for heavy in ("lerobot", "mujoco", "dm_control", "datasets", "robomimic", "torchvision", "h5py"):
+        assert heavy not in added, f"import manipagents.data imported {heavy}"
 
 
 def test_console_script_lists_its_subcommands():
@@ -22,3 +29,24 @@ def test_console_script_lists_its_subcommands():
     )
     for command in ("info", "convert", "collect", "train"):
         assert command in out.stdout
+
+
+def test_info_prints_the_dataset_summary(tmp_path):
+    from tests.data.fixtures import write_our_dataset
+
+    root = tmp_path / "ds"
+    episodes = write_our_dataset(root, lengths=(6, 9, 7), filter_keys={"better": [0, 2], "worse": [1]})
+    env = {"MANIPAGENTS_CACHE": str(tmp_path / "cache")}
+    out = subprocess.run(
+        [sys.executable, "-m", "manipagents.cli", "info", str(root)],
+        capture_output=True, text=True, check=True, env={**os.environ, **env},
+    ).stdout
+    assert "v3.0" in out
+    assert f"frames      {sum(len(e['action']) for e in episodes)}" in out
+    assert "episodes    3" in out
+    assert "observation.state" in out and "float32" in out and "(3,)" in out
+    assert "better       2 episodes" in out and "worse        1 episodes" in out
+    action_row = next(line for line in out.split("stats")[1].splitlines() if line.strip().startswith("action"))
+    first_mean = float(action_row.split("[")[1].split()[0].rstrip("]"))
+    overall = np.concatenate([e["action"] for e in episodes]).mean(0)
+    assert abs(first_mean - overall[0]) < 1e-3
