@@ -104,3 +104,22 @@ def test_rollout_policy_normalises_inputs_and_maps_actions_back():
     # x -> (x - 2) / 4 = [1, -1] -> action in [-1, 1] -> mapped to [10, 30]
     assert out["action"].flatten().tolist() == [30.0, 10.0]
     assert out["observation", "x"].flatten().tolist() == [6.0, -2.0], "the env's observations are not modified"
+
+
+def test_deterministic_rollouts_take_the_most_likely_mode():
+    from manipagents.modules import make_actor
+
+    torch.manual_seed(0)
+    actor = make_actor({("observation", "x"): (1,)}, 2, mlp_dims=(8,), num_modes=5).eval()
+    td = TensorDict({"observation": {"x": torch.randn(64, 1)}}, [64])
+    with torch.no_grad():
+        dist = actor.get_dist(td.clone())
+        best = dist.deterministic_sample
+        deterministic = RolloutPolicy(actor, deterministic=True)(td.clone())["action"]
+        sampled = RolloutPolicy(actor)(td.clone())["action"]
+    assert torch.allclose(deterministic, best)
+    # low-noise sampling picks a mode at random: some states get another mode's mean
+    assert not torch.allclose(sampled, best, atol=1e-3)
+    modes = dist.loc  # [64, 5, 2]
+    distance = (sampled.unsqueeze(-2) - modes).abs().amax(-1).min(-1).values
+    assert distance.max() < 1e-2, "every sampled action is (almost exactly) one mode's mean"

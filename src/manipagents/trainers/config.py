@@ -131,6 +131,9 @@ class EvalConfig:
         num_envs: environments stepped together (R is split across them).
         parallel: step the environments in worker processes (``ParallelEnv``).
         terminate_on_success: end an episode at the first success (robomimic's default).
+        deterministic: act with the policy's deterministic sample (for a GMM, the most
+            likely mode's mean) instead of sampling (robomimic samples a mode, with
+            low-noise scales: App. J).
         video: write an mp4 of the first rollout of each evaluation when rendering works.
         video_camera: camera rendered into the video.
         video_size: video frame size when the policy reads no camera (image policies'
@@ -143,6 +146,7 @@ class EvalConfig:
     num_envs: int = 10
     parallel: bool = False
     terminate_on_success: bool = True
+    deterministic: bool = False
     video: bool = False
     video_camera: str = "agentview"
     video_size: int = 256

@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 from tensordict import TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction_type
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 
@@ -34,6 +34,9 @@ class RolloutPolicy(TensorDictModuleBase):
         policy: the rollout policy of :class:`~manipagents.trainers.AlgorithmParts`.
         normalizer: the training-time normaliser (None when training used raw data).
         device: the policy's device (None: the env's).
+        deterministic: act with the distribution's deterministic sample (a GMM's most
+            likely mode's mean) instead of sampling (with low-noise evaluation, a GMM
+            then samples a mode and returns its mean, robomimic App. J).
     """
 
     def __init__(
@@ -42,11 +45,13 @@ class RolloutPolicy(TensorDictModuleBase):
         *,
         normalizer: Normalizer | None = None,
         device: torch.device | str | None = None,
+        deterministic: bool = False,
     ) -> None:
         super().__init__()
         self.policy = policy
         self.normalizer = normalizer
         self.device = torch.device(device) if device is not None else None
+        self.deterministic = deterministic
         self.in_keys = list(policy.in_keys)
         self.out_keys = list(policy.out_keys)
 
@@ -56,7 +61,8 @@ class RolloutPolicy(TensorDictModuleBase):
             inputs = inputs.to(self.device)
         if self.normalizer is not None:
             inputs = self.normalizer(inputs)
-        out = self.policy(inputs).select(*self.out_keys, strict=False)
+        with set_interaction_type(InteractionType.DETERMINISTIC if self.deterministic else None):
+            out = self.policy(inputs).select(*self.out_keys, strict=False)
         if self.normalizer is not None:
             out = self.normalizer.inverse(out)  # only "action" among the outputs is normalised
         tensordict.update(out.to(tensordict.device) if tensordict.device is not None else out)

@@ -287,7 +287,9 @@ class OfflineTrainer:
 
     def rollout_policy(self) -> RolloutPolicy:
         """The policy as the evaluation env runs it (normalisation and device handled)."""
-        return RolloutPolicy(self.parts.policy, normalizer=self.normalizer, device=self.device)
+        return RolloutPolicy(
+            self.parts.policy, normalizer=self.normalizer, device=self.device, deterministic=self.config.eval.deterministic
+        )
 
     def _evaluate_selected(self) -> None:
         """Evaluate the selected checkpoints whose epochs had no rollouts (e.g. lowest validation loss)."""
@@ -726,5 +728,5 @@ def load_policy(path: str | Path, *, device: str | torch.device = "cpu") -> Load
     normalizer = normalizer_from_state(payload["normalizer"])
     if normalizer is not None:
         normalizer.to(device)
-    policy = RolloutPolicy(parts.policy, normalizer=normalizer, device=device)
+    policy = RolloutPolicy(parts.policy, normalizer=normalizer, device=device, deterministic=config.eval.deterministic)
     return LoadedPolicy(policy=policy, parts=parts, config=config, epoch=int(payload["epoch"]), spec=payload["specs"])
