@@ -29,11 +29,28 @@ plugins:
             members_order: source
             filters: ["!^_"]
             merge_init_into_class: true
+extra_javascript:
+  - javascripts/mathjax.js
+  - https://unpkg.com/mathjax@3/es5/tex-mml-chtml.js
 nav:
   - Home: index.md
-  - Guide:
-      - Loading datasets: loading-datasets.md
+  - Installation and quickstart: installation.md
+  - Concepts: concepts.md
+  - Tutorials:
+      - Load a LeRobot dataset: loading-datasets.md
+      - Train IRIS: train-iris.md
+      - Compose losses: compose-losses.md
+      - Write your own transform: write-transform.md
       - Environment transforms: transforms.md
+      - Reproduce the robomimic study: robomimic-study.md
+      - Add your own task: add-task.md
+  - Algorithms:
+      - BC: algorithms/bc.md
+      - BC-RNN: algorithms/bc-rnn.md
+      - HBC: algorithms/hbc.md
+      - BCQ: algorithms/bcq.md
+      - CQL: algorithms/cql.md
+      - IRIS: algorithms/iris.md
   - API reference:
       - manipagents.data: api/data.md
       - manipagents.envs: api/envs.md

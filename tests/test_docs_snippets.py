@@ -1,4 +1,4 @@
-"""Every ```python block of the user guide (``docs/*.md``) runs.
+"""Every ```python block of the user guide (``docs/**/*.md`` but the API reference) runs.
 
 The blocks of one page run in order in one namespace, in a scratch folder where
 ``path/to/dataset`` (and ``path/to/image_dataset``) are small Lift datasets collected
@@ -24,7 +24,7 @@ def snippets(page: Path) -> list[str]:
     return [m["code"] for m in BLOCK.finditer(page.read_text()) if not m["marker"]]
 
 
-PAGES = sorted(p for p in DOCS.glob("*.md") if snippets(p))
+PAGES = sorted(p for p in DOCS.rglob("*.md") if "api" not in p.relative_to(DOCS).parts and snippets(p))
 
 
 @pytest.fixture(scope="session")
@@ -51,7 +51,7 @@ def test_blocks_are_found():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("page", PAGES, ids=[p.stem for p in PAGES])
+@pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(DOCS)) for p in PAGES])
 def test_page_snippets_run(page, datasets, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)
     monkeypatch.setenv("MANIPAGENTS_CACHE", str(tmp_path / "cache"))

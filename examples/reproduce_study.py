@@ -1,0 +1,129 @@
+"""Run the robomimic study's comparison on our simulated datasets and tabulate it.
+
+For every algorithm × dataset × seed, the ``<algorithm>/low_dim/<type>`` preset (the
+paper's hyperparameter tables) is trained with a CPU-sized version of the App. B.2
+protocol (N epochs × M gradient steps, R rollouts every E epochs). As in the paper, a
+run scores the maximum success rate over its evaluations, and a cell reports the mean ±
+std over seeds. The table (markdown) and every run's numbers (JSON) are written to
+``--out``.
+
+    python examples/reproduce_study.py --algorithms bc,bc_rnn --datasets lift_ph,lift_mh
+    python examples/reproduce_study.py --algorithms bc_rnn,hbc,iris --datasets can_paired --jobs 2
+
+Datasets are generated once by the scripted demonstrators (``<task>_<recipe>``, recipes
+``ph``, ``mh``, ``mg``, ``paired``) and reused from the cache.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+from manipagents.data.cache import resolve_cache_dir
+from manipagents.envs.collect import collect_dataset
+
+TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
+# the paper uses the PH hyperparameters for its Can-Paired dataset's proficient operator
+PRESET_TYPE = {"ph": "ph", "mh": "mh", "mg": "mg", "paired": "ph"}
+
+
+def dataset_path(name: str, episodes: int, seed: int = 0) -> Path:
+    """Generate (once) and return the dataset ``<task>_<recipe>``."""
+    task, recipe = name.split("_")
+    path = resolve_cache_dir(None) / "study" / f"{TASKS[task]}-{recipe}-{episodes}ep-seed{seed}"
+    if not (path / "meta" / "info.json").is_file():
+        collect_dataset(TASKS[task], recipe, episodes, "low_dim", path, workers=2, seed=seed, overwrite=True)
+    return path
+
+
+def run_one(job: dict) -> dict:
+    """Train one (algorithm, dataset, seed) run in this process; return its scores."""
+    import torch
+
+    from manipagents.trainers import apply_overrides, get_preset, train
+
+    torch.set_num_threads(1)
+    recipe = job["dataset"].split("_")[1]
+    config = apply_overrides(
+        get_preset(f"{job['algorithm']}/low_dim/{PRESET_TYPE[recipe]}"),
+        [
+            f"dataset={job['path']}",
+            f"seed={job['seed']}",
+            f"train.num_epochs={job['epochs']}",
+            f"train.steps_per_epoch={job['steps']}",
+            f"eval.every_epochs={job['eval_every']}",
+            f"eval.rollouts={job['rollouts']}",
+            "train.num_threads=1",
+            "logging.progress=false",
+            f"output_dir={job['out'] / 'runs'}",
+            f"name={job['algorithm']}-{job['dataset']}-s{job['seed']}",
+        ],
+    )
+    result = train(config)
+    evaluations = result.selection.evaluations
+    tagged = result.selection.epochs()
+    return {
+        **{k: job[k] for k in ("algorithm", "dataset", "seed")},
+        "max_success": max(e.success_rate for e in evaluations.values()),
+        "selected": {
+            tag: evaluations[epoch].success_rate for tag, epoch in tagged.items() if epoch in evaluations
+        },
+        "curve": {int(epoch): e.success_rate for epoch, e in sorted(evaluations.items())},
+        "run_dir": str(result.run_dir),
+    }
+
+
+def table(results: list[dict], algorithms: list[str], datasets: list[str]) -> str:
+    """Markdown table: datasets × algorithms, mean ± std (over seeds) of the max success rate."""
+    lines = ["| dataset | " + " | ".join(algorithms) + " |", "|---|" + "---|" * len(algorithms)]
+    for dataset in datasets:
+        cells = []
+        for algorithm in algorithms:
+            scores = [100 * r["max_success"] for r in results if r["algorithm"] == algorithm and r["dataset"] == dataset]
+            if not scores:
+                cells.append("–")
+                continue
+            std = statistics.pstdev(scores) if len(scores) > 1 else 0.0
+            cells.append(f"{statistics.mean(scores):.1f} ± {std:.1f} (n={len(scores)})")
+        lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--algorithms", default="bc,bc_rnn", help="comma-separated preset algorithms")
+    parser.add_argument("--datasets", default="lift_ph,lift_mh", help="comma-separated <task>_<recipe>")
+    parser.add_argument("--seeds", default="0,1,2")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes per generated dataset")
+    parser.add_argument("--epochs", type=int, default=20, help="N (paper: 2000)")
+    parser.add_argument("--steps-per-epoch", type=int, default=100, help="M (paper: 100)")
+    parser.add_argument("--eval-every", type=int, default=5, help="E (paper: 50)")
+    parser.add_argument("--rollouts", type=int, default=20, help="R (paper: 50)")
+    parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
+    parser.add_argument("--out", type=Path, default=Path("results"))
+    args = parser.parse_args()
+
+    algorithms, datasets = args.algorithms.split(","), args.datasets.split(",")
+    args.out.mkdir(parents=True, exist_ok=True)
+    paths = {name: dataset_path(name, args.episodes) for name in datasets}
+    jobs = [
+        {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "epochs": args.epochs,
+         "steps": args.steps_per_epoch, "eval_every": args.eval_every, "rollouts": args.rollouts, "out": args.out}
+        for d in datasets for a in algorithms for s in args.seeds.split(",")
+    ]
+    with ProcessPoolExecutor(max_workers=args.jobs) as pool:
+        results = list(pool.map(run_one, jobs))
+    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}"
+    (args.out / f"{stem}.json").write_text(json.dumps(results, indent=1))
+    markdown = table(results, algorithms, datasets)
+    protocol = (f"N={args.epochs} epochs × M={args.steps_per_epoch} steps, R={args.rollouts} rollouts every "
+                f"E={args.eval_every} epochs, {args.episodes}-episode datasets, seeds {args.seeds}")
+    (args.out / f"{stem}.md").write_text(f"Max success rate (%) over training; {protocol}.\n\n{markdown}\n")
+    print(f"\n{protocol}\n{markdown}")
+
+
+if __name__ == "__main__":
+    main()
