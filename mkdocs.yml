@@ -24,6 +24,10 @@ plugins:
           paths: [src]
           options:
             docstring_style: google
+            docstring_options:
+              # the docstrings document related arguments together ("seq_len / n_step: ...")
+              warn_unknown_params: false
+              warn_missing_types: false
             show_source: false
             show_root_heading: true
             members_order: source

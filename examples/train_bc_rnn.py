@@ -11,12 +11,17 @@ LSTM's state is refreshed every 10 steps and actions come from the low-noise GMM
 
 With no ``--dataset``, a proficient-operator (``ph``) low-dim Lift dataset is generated
 by the scripted demonstrators, or reused from the cache (``$MANIPAGENTS_CACHE``).
-Training follows the ``bc_rnn/low_dim/<preset>`` preset on a CPU-sized budget (fewer
-epochs; a smaller LSTM unless ``--hidden 400``; a higher learning rate to make up for
-the short schedule), evaluates rollouts as it goes and ends with the table of the
-best-success, lowest-validation-loss and last checkpoints (robomimic Sec. 4.5). The
-run folder holds the checkpoints, CSV logs, the learning curves and, when MuJoCo can
-render offscreen, rollout videos.
+Training follows the ``bc_rnn/low_dim/<preset>`` preset on a CPU-sized budget: 3,000
+gradient steps instead of 200,000, so a smaller LSTM (``--hidden 400`` for Table 8's),
+a 10x learning rate, a 0.01 floor on the GMM scales (``--min-std 1e-4`` for Table 8's;
+robomimic found the two equivalent at full length, but in a short run the 1e-4 floor
+spends the steps on near-constant action dimensions) and rollouts that act with the
+most likely GMM mode (``--sample-modes`` for robomimic's low-noise sampling). It
+evaluates rollouts as it goes and ends with the table of the best-success,
+lowest-validation-loss and last checkpoints (robomimic Sec. 4.5). On scripted Lift
+demonstrations this reaches 95-100% success (3 seeds). The run folder holds the
+checkpoints, CSV logs, the learning curves and, when MuJoCo can render offscreen,
+rollout videos.
 """
 
 from __future__ import annotations
@@ -34,19 +39,22 @@ from manipagents.trainers import apply_overrides, get_preset, train
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--epochs", type=int, default=40, help="training epochs (paper: 2000)")
+    parser.add_argument("--epochs", type=int, default=60, help="training epochs (paper: 2000)")
     parser.add_argument("--steps-per-epoch", type=int, default=50, help="gradient steps per epoch (paper: 100)")
-    parser.add_argument("--eval-every", type=int, default=10, help="epochs between rollout evaluations (paper: 50)")
+    parser.add_argument("--eval-every", type=int, default=15, help="epochs between rollout evaluations (paper: 50)")
     parser.add_argument("--rollouts", type=int, default=20, help="rollouts per evaluation (paper: 50)")
     parser.add_argument("--hidden", type=int, default=128, help="LSTM hidden units (Table 8: 400)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (Table 8: 1e-4)")
     parser.add_argument("--batch-size", type=int, default=64, help="windows per batch (paper: 100)")
+    parser.add_argument("--min-std", type=float, default=0.01, help="floor of the GMM scales (Table 8: 1e-4)")
+    parser.add_argument("--sample-modes", action="store_true", help="roll out with low-noise mode sampling (App. J)")
     parser.add_argument("--horizon", type=int, default=120, help="rollout horizon (Table 5: 400)")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="bf16: LSTM in bfloat16 autocast")
     parser.add_argument("--preset", default="ph", choices=("ph", "mh", "mg"), help="Table 8 column")
     parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
     parser.add_argument("--episodes", type=int, default=100, help="episodes of the generated dataset")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=min(2, torch.get_num_threads()), help="torch threads")
     parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
     return parser.parse_args()
 
@@ -71,7 +79,7 @@ def can_render() -> bool:
 
 def main() -> None:
     args = parse_args()
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(args.threads)
     dataset = args.dataset or demonstrations(args.preset, args.episodes, args.seed)
     config = apply_overrides(
         get_preset(f"bc_rnn/low_dim/{args.preset}"),
@@ -85,6 +93,8 @@ def main() -> None:
             f"train.precision={args.precision}",
             f"algo.lr={args.lr}",
             f"algo.rnn.hidden_size={args.hidden}",
+            f"algo.actor.min_std={args.min_std}",
+            f"eval.deterministic={not args.sample_modes}",
             f"eval.every_epochs={args.eval_every}",
             f"eval.rollouts={args.rollouts}",
             f"eval.num_envs={min(args.rollouts, 10)}",

@@ -32,7 +32,7 @@ def datasets(tmp_path_factory):
     from manipagents.envs.collect import collect_dataset
 
     root = tmp_path_factory.mktemp("docs_datasets")
-    low_dim = collect_dataset("Lift", "ph", 4, "low_dim", root / "lift", show_progress=False)
+    low_dim = collect_dataset("Lift", "mh", 12, "low_dim", root / "lift", show_progress=False)
     return {"path/to/dataset": low_dim, "image": root / "lift_image"}
 
 
@@ -50,7 +50,6 @@ def test_blocks_are_found():
     assert BLOCK.search("<!-- no-test -->\n```python\nx\n```")["marker"]
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("page", PAGES, ids=[str(p.relative_to(DOCS)) for p in PAGES])
 def test_page_snippets_run(page, datasets, tmp_path, monkeypatch):
     monkeypatch.chdir(tmp_path)

@@ -9,8 +9,8 @@ epoch had no rollouts). Everything algorithm-specific comes from
 :class:`~manipagents.trainers.algorithms.AlgorithmParts`.
 
 Reproducibility: the replay buffers sample with their own seeded generators,
-evaluation runs under a forked RNG seeded per epoch, and every checkpoint stores the
-RNG states, so ``resume`` continues an interrupted run with the same losses as an
+evaluation seeds the RNGs per epoch and restores them afterwards, and every checkpoint
+stores the RNG states, so ``resume`` continues an interrupted run with the same losses as an
 uninterrupted one (on CPU, same seed).
 """
 
@@ -144,7 +144,6 @@ class OfflineTrainer:
         self.epoch = 0
         self.step = 0
         self._env: EnvBase | None = None
-        self._parameters = [p for group in parts.optimizers for p in group.parameters]
 
     # ------------------------------------------------------------------ loop
 
@@ -243,27 +242,24 @@ class OfflineTrainer:
         return epoch % every == 0 or epoch == self.config.train.num_epochs
 
     def evaluate_policy(self, epoch: int) -> EvalResult:
-        """R rollouts of the current weights, under an RNG seeded by ``epoch``.
+        """R rollouts of the current weights, with RNGs seeded by ``epoch``.
 
-        The training RNG stream is left untouched, so evaluations do not change training.
+        The global RNG states are restored afterwards, so evaluations do not change training.
         """
         cfg = self.config
         if self._env is None:
             self._env = self.env_factory()
         policy = self.rollout_policy()
-        horizon = self.horizon
-        devices = [self.device] if self.device.type == "cuda" else []
-        with torch.random.fork_rng(devices=devices):
-            torch.manual_seed(derive_seed(cfg.seed, 3, epoch))
-            self.parts.policy.eval()
-            try:
-                result = evaluate(
-                    self._env, policy, cfg.eval.rollouts, max_steps=horizon, seed=derive_seed(cfg.seed, 4, epoch)
-                )
-                if cfg.eval.video and self.video_env_factory is not None and self.run_dir is not None:
-                    self._write_video(policy, epoch)
-            finally:
-                self.parts.policy.train()
+        saved = capture_rng_state()
+        seed_everything(derive_seed(cfg.seed, 3, epoch))
+        self.parts.policy.eval()
+        try:
+            result = evaluate(self._env, policy, cfg.eval.rollouts, max_steps=self.horizon, seed=derive_seed(cfg.seed, 4, epoch))
+            if cfg.eval.video and self.video_env_factory is not None and self.run_dir is not None:
+                self._write_video(policy, epoch)
+        finally:
+            self.parts.policy.train()
+            restore_rng_state(saved)
         return result
 
     def _write_video(self, policy: RolloutPolicy, epoch: int) -> None:
