@@ -17,7 +17,8 @@ backward passes, every optimiser's step and (IRIS) the target update —
 
 Shapes are robomimic's Lift low-dim ones (19-D observation in 4 entries, 7-D action),
 batches of 100 windows of 10 steps. Methods run in alternating rounds of ``--steps``
-steps on pinned threads; per-step medians over the rounds and the ratios are printed.
+steps on pinned threads; per-step medians (wall-clock and process CPU time, which
+stays meaningful on a shared machine with one thread) and the ratios are printed.
 Run with ``python benchmarks/hierarchical_throughput.py [--threads 2] [--rounds 7]``.
 """
 
@@ -214,28 +215,30 @@ def main() -> None:
             "robomimic": robomimic_step(algorithm, args.batch_size, args.seq_len),
             "bare": bare_step(algorithm, args.batch_size, args.seq_len),
         }
-        times: dict[str, list[float]] = {name: [] for name in steps}
+        wall: dict[str, list[float]] = {name: [] for name in steps}
+        cpu: dict[str, list[float]] = {name: [] for name in steps}
         for step in steps.values():  # warm-up
             for _ in range(3):
                 step()
         for _ in range(args.rounds):
             for name, step in steps.items():
-                start = time.perf_counter()
+                start, start_cpu = time.perf_counter(), time.process_time()
                 for _ in range(args.steps):
                     step()
-                times[name].append((time.perf_counter() - start) / args.steps)
-        medians = {name: statistics.median(values) for name, values in times.items()}
-        results[algorithm] = {name: 1.0 / value for name, value in medians.items()}
+                wall[name].append((time.perf_counter() - start) / args.steps)
+                cpu[name].append((time.process_time() - start_cpu) / args.steps)
+        results[algorithm] = {}
         print(f"\n{algorithm.upper()} (batch {args.batch_size} x {args.seq_len}, {args.threads} threads, "
               f"median of {args.rounds} rounds x {args.steps} steps)")
-        for name, value in medians.items():
-            print(f"  {name:<10} {1e3 * value:8.1f} ms/step  {1.0 / value:6.2f} steps/s")
-        for name in ("ours", "ours_bf16"):
-            print(
-                f"  {name} vs robomimic: {medians['robomimic'] / medians[name]:.2f}x   "
-                f"{name} vs bare: {medians['bare'] / medians[name]:.2f}x"
-            )
-        print(f"  bare vs robomimic: {medians['robomimic'] / medians['bare']:.2f}x (the ceiling of a float32 eager step)")
+        for clock, times in (("wall", wall), ("process CPU", cpu)):
+            medians = {name: statistics.median(values) for name, values in times.items()}
+            results[algorithm][clock] = {name: 1.0 / value for name, value in medians.items()}
+            print(f" {clock} time:")
+            for name, value in medians.items():
+                print(
+                    f"  {name:<10} {1e3 * value:8.1f} ms/step  {1.0 / value:6.2f} steps/s  "
+                    f"vs robomimic {medians['robomimic'] / value:.2f}x  vs bare {medians['bare'] / value:.2f}x"
+                )
     if args.json:
         with open(args.json, "w") as f:
             json.dump({"threads": args.threads, "steps_per_s": results}, f, indent=2)

@@ -79,12 +79,12 @@ def ours(source, preset: str, device: torch.device, *overrides: str) -> tuple[Ca
     """(one trainer step including sampling, one sampling call) for ``preset``."""
     from manipagents.data.replay import make_replay_buffer
     from manipagents.trainers import OfflineTrainer, apply_overrides, get_preset
-    from manipagents.trainers.offline import _build, data_spec, observation_keys
+    from manipagents.trainers.offline import build_parts, data_spec, observation_keys
 
     config = apply_overrides(get_preset(preset), [f"train.batch_size={BATCH}", *overrides])
     spec = data_spec(source, observation_keys(config, source))
     torch.manual_seed(0)
-    parts = _build(config, spec, source, device)
+    parts = build_parts(config, spec, source, device)
     buffer = make_replay_buffer(
         source, parts.sample_kind, batch_size=BATCH, keys=parts.sample_keys, seed=0, device=device, **parts.sampler_kwargs
     )

@@ -74,7 +74,7 @@ def demonstrations(episodes: int, seed: int) -> Path:
 def main() -> None:
     args = parse_args()
     torch.manual_seed(args.seed)
-    torch.set_num_threads(min(2, torch.get_num_threads()))
+    torch.set_num_threads(1)  # small networks: one thread is fastest on a shared CPU
 
     # 1. One dataset, two views: windows for the actor, transitions for the critics.
     source = load_lerobot(args.dataset or demonstrations(args.episodes, args.seed))

@@ -9,6 +9,7 @@ std over seeds. The table (markdown) and every run's numbers (JSON) are written 
 
     python examples/reproduce_study.py --algorithms bc,bc_rnn --datasets lift_ph,lift_mh
     python examples/reproduce_study.py --algorithms bc_rnn,hbc,iris --datasets can_paired --jobs 2
+    python examples/reproduce_study.py --epochs 60 --steps-per-epoch 50 algo.lr=1e-3  # overrides for every run
 
 Datasets are generated once by the scripted demonstrators (``<task>_<recipe>``, recipes
 ``ph``, ``mh``, ``mg``, ``paired``) and reused from the cache.
@@ -60,6 +61,7 @@ def run_one(job: dict) -> dict:
             "logging.progress=false",
             f"output_dir={job['out'] / 'runs'}",
             f"name={job['algorithm']}-{job['dataset']}-s{job['seed']}",
+            *job["overrides"],
         ],
     )
     result = train(config)
@@ -104,6 +106,7 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=20, help="R (paper: 50)")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
     parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides applied to every run")
     args = parser.parse_args()
 
     algorithms, datasets = args.algorithms.split(","), args.datasets.split(",")
@@ -111,7 +114,8 @@ def main() -> None:
     paths = {name: dataset_path(name, args.episodes) for name in datasets}
     jobs = [
         {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "epochs": args.epochs,
-         "steps": args.steps_per_epoch, "eval_every": args.eval_every, "rollouts": args.rollouts, "out": args.out}
+         "steps": args.steps_per_epoch, "eval_every": args.eval_every, "rollouts": args.rollouts, "out": args.out,
+         "overrides": args.overrides}
         for d in datasets for a in algorithms for s in args.seeds.split(",")
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
@@ -120,7 +124,8 @@ def main() -> None:
     (args.out / f"{stem}.json").write_text(json.dumps(results, indent=1))
     markdown = table(results, algorithms, datasets)
     protocol = (f"N={args.epochs} epochs × M={args.steps_per_epoch} steps, R={args.rollouts} rollouts every "
-                f"E={args.eval_every} epochs, {args.episodes}-episode datasets, seeds {args.seeds}")
+                f"E={args.eval_every} epochs, {args.episodes}-episode datasets, seeds {args.seeds}"
+                + (f", overrides: {' '.join(args.overrides)}" if args.overrides else ""))
     (args.out / f"{stem}.md").write_text(f"Max success rate (%) over training; {protocol}.\n\n{markdown}\n")
     print(f"\n{protocol}\n{markdown}")
 

@@ -17,8 +17,10 @@ from manipagents.trainers.checkpoint import load_checkpoint, save_checkpoint
 from manipagents.trainers.config import (
     ActorConfig,
     BCConfig,
+    BCQConfig,
     BCRNNConfig,
     ConfigError,
+    CQLConfig,
     EvalConfig,
     LoggingConfig,
     ObservationConfig,
@@ -32,10 +34,22 @@ from manipagents.trainers.config import (
     register_algorithm_config,
     save_config,
 )
+from manipagents.trainers.cores import configure_cores
 from manipagents.trainers.distributed import DistributedContext, init_distributed
 from manipagents.trainers.evaluation import RolloutPolicy, evaluate, record_video
 from manipagents.trainers.logging import RunLogger, make_logger, plot_learning_curves, write_video
-from manipagents.trainers.offline import OfflineTrainer, TrainResult, load_policy, resume, train
+from manipagents.trainers.offline import (
+    LoadedPolicy,
+    OfflineTrainer,
+    TrainResult,
+    build_parts,
+    data_spec,
+    load_policy,
+    make_eval_env,
+    observation_keys,
+    resume,
+    train,
+)
 from manipagents.trainers.presets import get_preset, preset_names, register_preset, rollout_horizon
 from manipagents.trainers.hierarchical import HBCConfig, IRISConfig, PlannerConfig  # registers hbc and iris
 from manipagents.trainers.selection import EvalResult, PolicySelection
@@ -44,16 +58,22 @@ __all__ = [
     "ActorConfig",
     "AlgorithmParts",
     "BCConfig",
+    "BCQConfig",
     "BCRNNConfig",
+    "CQLConfig",
     "ConfigError",
     "DataSpec",
     "DistributedContext",
     "EvalConfig",
     "EvalResult",
+    "HBCConfig",
+    "IRISConfig",
+    "LoadedPolicy",
     "LoggingConfig",
     "ObservationConfig",
     "OfflineTrainer",
     "OptimizerGroup",
+    "PlannerConfig",
     "PolicySelection",
     "RNNConfig",
     "RolloutPolicy",
@@ -64,15 +84,20 @@ __all__ = [
     "algorithm_builders",
     "apply_overrides",
     "build_algorithm",
+    "build_parts",
     "config_from_dict",
     "config_to_dict",
+    "configure_cores",
+    "data_spec",
     "evaluate",
     "get_preset",
     "init_distributed",
     "load_checkpoint",
     "load_config",
     "load_policy",
+    "make_eval_env",
     "make_logger",
+    "observation_keys",
     "plot_learning_curves",
     "preset_names",
     "record_video",

@@ -4,7 +4,7 @@
 ``.json`` / ``.yaml`` config file; ``key=value`` pairs override any config entry
 (``train.num_epochs=200``, ``algo.rnn.hidden_size=1000``, ``eval.rollouts=20``, ...).
 ``--resume RUN_DIR`` continues an interrupted run (overrides apply on top of its saved
-config). Launch with ``torchrun --nproc_per_node=N -m manipagents train ...`` to train
+config). Launch with ``torchrun --nproc_per_node=N -m manipagents.cli train ...`` to train
 data-parallel.
 """
 

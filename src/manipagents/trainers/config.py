@@ -490,8 +490,6 @@ def _coerce(hint: Any, value: Any, path: str) -> Any:
             raise ConfigError(f"{path} must be a list, got {value!r}")
         item = args[0]
         return tuple(_coerce(item, v, f"{path}[{i}]") for i, v in enumerate(value))
-    if hint is Any:
-        return value
     if hint is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{path} must be true or false, got {value!r}")

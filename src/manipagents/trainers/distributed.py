@@ -1,8 +1,8 @@
 """Data-parallel offline training with ``torch.distributed``.
 
 Launch the same command on every process with ``torchrun`` (``torchrun --nproc_per_node=2
--m manipagents train ...``): each rank samples its own batches (its sampler is seeded with
-``seed + rank``), computes its loss and gradients, and the gradients are averaged across
+-m manipagents.cli train ...``): each rank samples its own batches (its sampler has its own
+seed, derived from the run's seed and the rank), computes its loss and gradients, and the gradients are averaged across
 ranks with one all-reduce per step before every rank applies the same optimiser step —
 so the replicas stay identical, and the effective batch size is ``world_size x
 batch_size``. The backend is gloo on CPU and NCCL on CUDA. Rank 0 alone validates,

@@ -9,6 +9,8 @@ later steps are ignored until the round ends.
 
 from __future__ import annotations
 
+from contextlib import nullcontext
+
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -61,7 +63,7 @@ class RolloutPolicy(TensorDictModuleBase):
             inputs = inputs.to(self.device)
         if self.normalizer is not None:
             inputs = self.normalizer(inputs)
-        with set_interaction_type(InteractionType.DETERMINISTIC if self.deterministic else None):
+        with set_interaction_type(InteractionType.DETERMINISTIC) if self.deterministic else nullcontext():
             out = self.policy(inputs).select(*self.out_keys, strict=False)
         if self.normalizer is not None:
             out = self.normalizer.inverse(out)  # only "action" among the outputs is normalised

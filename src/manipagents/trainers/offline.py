@@ -54,6 +54,7 @@ __all__ = [
     "data_spec",
     "make_normalizer",
     "make_eval_env",
+    "build_parts",
     "load_policy",
     "LoadedPolicy",
 ]
@@ -502,8 +503,9 @@ def _image_size(spec: DataSpec) -> int | None:
     return sizes.pop() if sizes else None
 
 
-def _build(config: TrainConfig, spec: DataSpec, source: Any, device: torch.device) -> AlgorithmParts:
-    """The algorithm's parts, created on ``device``, in the configured precision."""
+def build_parts(config: TrainConfig, spec: DataSpec, source: Any, device: torch.device) -> AlgorithmParts:
+    """The algorithm's parts for ``config``, created on ``device``, with the cores set up
+    as ``train.precision`` says (:func:`~manipagents.trainers.cores.configure_cores`)."""
     with device:  # networks and optimiser states are created on the training device
         parts = build_algorithm(config, spec, source)
     configure_cores([parts.loss, parts.policy], bf16=config.train.precision == "bf16")
@@ -596,7 +598,7 @@ def train(
     names = observation_keys(config, source)
     spec = data_spec(source, names)
     seed_everything(config.seed)
-    parts = _build(config, spec, source, device)
+    parts = build_parts(config, spec, source, device)
     context.broadcast_module(parts.loss)
     seed_everything(derive_seed(config.seed, 0, context.rank))
     normalizer = make_normalizer(config, source, spec)
@@ -718,7 +720,7 @@ def load_policy(path: str | Path, *, device: str | torch.device = "cpu") -> Load
     """Rebuild the networks of a checkpoint from its config and specs (no dataset needed)."""
     payload = load_checkpoint(path, device)
     config = config_from_dict(payload["config"])
-    parts = _build(config, DataSpec.from_dict(payload["specs"]), None, torch.device(device))
+    parts = build_parts(config, DataSpec.from_dict(payload["specs"]), None, torch.device(device))
     parts.loss.load_state_dict(payload["model"])
     parts.policy.eval()
     normalizer = normalizer_from_state(payload["normalizer"])
