@@ -29,8 +29,20 @@ from manipagents.modules.policies import (
 from manipagents.modules.recurrent import RECURRENT_KINDS, RecurrentCore
 from manipagents.modules.spatial_softmax import SpatialSoftmax
 from manipagents.modules.vae import PRIORS, VAE
+from manipagents.modules.hierarchical import (
+    BCQStateValue,
+    HierarchicalPolicy,
+    SubgoalPlanner,
+    SubgoalProposer,
+    ValueGuidedPlanner,
+)
 
 __all__ = [
+    "BCQStateValue",
+    "HierarchicalPolicy",
+    "SubgoalPlanner",
+    "SubgoalProposer",
+    "ValueGuidedPlanner",
     "ActionSampler",
     "ArgmaxQPolicy",
     "CropRandomizer",

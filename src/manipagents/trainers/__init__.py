@@ -1,8 +1,11 @@
 """Offline training: configs and presets, the training loop, evaluation, checkpoints, logging.
 
->>> from manipagents.trainers import get_preset, apply_overrides, train  # doctest: +SKIP
->>> config = apply_overrides(get_preset("bc_rnn/low_dim/ph"), ["dataset=data/lift_ph", "env=Lift"])
->>> result = train(config)
+Example::
+
+    from manipagents.trainers import apply_overrides, get_preset, train
+
+    config = apply_overrides(get_preset("bc_rnn/low_dim/ph"), ["dataset=data/lift_ph", "env=Lift"])
+    result = train(config)  # prints the best-success / lowest-valid-loss / last table
 """
 
 from manipagents.trainers.algorithms import (

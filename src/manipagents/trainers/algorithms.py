@@ -7,8 +7,8 @@ terms each one owns, target-network updaters, what the replay buffer samples, th
 rollout policy and the environment transforms the policy needs. Algorithms differ only
 by these parts.
 
->>> sorted(algorithm_builders())  # doctest: +SKIP
-['bc', 'bc_rnn', ...]
+>>> {"bc", "bc_rnn", "bcq", "cql"} <= set(algorithm_builders())
+True
 """
 
 from __future__ import annotations
