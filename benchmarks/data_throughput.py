@@ -4,8 +4,10 @@ One synthetic Lift-shaped dataset (robomimic's low-dim keys, 7-D actions) is wri
 a robomimic hdf5 file, converted to LeRobot v3.0 by ``manipagents convert robomimic``
 (timed: conversion frames/s), then sampled in windows of 10 steps, batches of 100, by
 
-* ours: ``make_replay_buffer(source, kind, batch_size=100, seq_len=10).sample()``
-  (also the step / transition / subgoal kinds);
+* ours: ``make_replay_buffer(source, kind, batch_size=100, seq_len=10).sample()``,
+  once with the entries robomimic returns (observations, actions, rewards, dones:
+  ``keys=``) and once with every entry of the dataset (next observations, timestamps,
+  indices, ...), and the step / transition / subgoal kinds;
 * LeRobot 0.4.x: ``LeRobotDataset`` with 10-step ``delta_timestamps`` + ``DataLoader``
   (0 and 2 workers);
 * robomimic 0.3.0: ``SequenceDataset`` with ``hdf5_cache_mode="all"`` + ``DataLoader``.
@@ -151,9 +153,14 @@ def run(args: argparse.Namespace) -> None:
             keys += [f"observation.images.{c.removesuffix('_image')}" for c in CAMERAS]
         methods: dict[str, Callable[[], object]] = {}
         kinds = ("sequence", "step", "transition", "subgoal") if not images else ("sequence",)
+        # what robomimic's SequenceDataset returns here: observations, actions, rewards, dones
+        same_keys = [("observation", *k.split(".")[1:]) for k in keys if k != "action"] + [
+            "action", ("next", "reward"), ("next", "done")]
+        methods["ours[sequence, same keys]"] = make_replay_buffer(
+            source, "sequence", batch_size=batch, seq_len=10, keys=same_keys).sample
         for kind in kinds:
             rb = make_replay_buffer(source, kind, batch_size=batch, seq_len=10)
-            methods[f"ours[{kind}]"] = rb.sample
+            methods[f"ours[{kind}, all keys]"] = rb.sample
         lerobot = lerobot_dataset(out, keys, 10, source.fps)
         methods["lerobot[0 workers]"] = loader_iter(lerobot, batch, 0)
         if args.workers:

@@ -12,8 +12,9 @@ The script reads top to bottom, with no trainer class:
 4. one optimiser per owner of a ``loss_*`` term (actor: ``loss_actor``; critics:
    ``loss_qvalue``; shared encoder: both), soft target updates;
 5. a rollout in the simulator with a policy that uses both parts: draw N actions
-   from the BC-RNN's GMM (its LSTM state refreshed every 10 steps) and act with the one
-   the first critic values most.
+   from the BC-RNN's GMM (its LSTM state refreshed every 10 steps; in ``eval()`` mode
+   the GMM samples with low noise, so the draws are its mode means, as BCQ's GMM
+   sampler does in robomimic) and act with the one the first critic values most.
 
     python examples/compose_losses.py                      # a few minutes on a CPU
     python examples/compose_losses.py --steps 2000 --rollouts 50
@@ -95,7 +96,7 @@ def main() -> None:
     features = {"features": (64,)}
 
     # 3. Two losses from two algorithms.
-    actor = make_actor(features, action_dim, head="gmm", mlp_dims=(), rnn={"hidden_size": 128}, low_noise_eval=False)
+    actor = make_actor(features, action_dim, head="gmm", mlp_dims=(), rnn={"hidden_size": 128})
     critics = make_qvalue_ensemble(features, action_dim, num_critics=2, hidden_dims=(300, 400))
     bc_rnn = BCRNNLoss(actor)
     bcq = BCQLoss(PolicySampler(actor), critics, num_action_samples=10)  # its sampler is the BC-RNN actor

@@ -143,6 +143,9 @@ class EpisodeStorage(TensorStorage):
         spec: SampleSpec,
         next_index: torch.Tensor | None = None,
     ) -> None:
+        # plain tensors over the same (memory-mapped) storage index faster than
+        # MemoryMappedTensor views, and share the pages: no copy is made
+        data = data.apply(lambda t: t.as_subclass(torch.Tensor))
         super().__init__(data, max_size=data.shape[0])
         self.spec = spec
         episode_of_row = torch.repeat_interleave(
