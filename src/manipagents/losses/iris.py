@@ -52,8 +52,7 @@ class IRISLoss(HBCLoss):
     :meth:`state_value` builds the subgoal scorer of the rollout policy.
 
     Args:
-        planner, actor_network, kl_weight, mode, loss_function, l1_weight, cos_weight,
-            count_padding: as in :class:`HBCLoss`.
+        planner, actor_network, kl_weight, mode, loss_function, l1_weight, cos_weight, count_padding: as in :class:`HBCLoss`.
         value_loss: the BCQ loss of the value (VAE action sampler, 2 critics, optional
             perturbation actor) over the same observation entries as the subgoals.
 
