@@ -35,10 +35,9 @@ from torchrl.modules import MLP
 from torchrl.objectives import SoftUpdate
 
 from manipagents.data import load_lerobot
-from manipagents.data.cache import resolve_cache_dir
 from manipagents.data.replay import make_replay_buffer
 from manipagents.envs import make_env
-from manipagents.envs.collect import collect_dataset
+from manipagents.envs.collect import cached_demonstrations
 from manipagents.losses import BCQLoss, BCRNNLoss
 from manipagents.modules import (
     ArgmaxQPolicy,
@@ -64,12 +63,6 @@ def parse_args() -> argparse.Namespace:
     return parser.parse_args()
 
 
-def demonstrations(episodes: int, seed: int) -> Path:
-    """The scripted ``ph`` Lift dataset, collected once and then reused from the cache."""
-    path = resolve_cache_dir(None) / "demonstrations" / f"Lift-ph-low_dim-{episodes}ep-seed{seed}"
-    if not (path / "meta" / "info.json").is_file():
-        collect_dataset("Lift", "ph", episodes, "low_dim", path, workers=2, seed=seed, overwrite=True)
-    return path
 
 
 def main() -> None:
@@ -78,7 +71,7 @@ def main() -> None:
     torch.set_num_threads(1)  # small networks: one thread is fastest on a shared CPU
 
     # 1. One dataset, two views: windows for the actor, transitions for the critics.
-    source = load_lerobot(args.dataset or demonstrations(args.episodes, args.seed))
+    source = load_lerobot(args.dataset or cached_demonstrations("Lift", "ph", args.episodes, seed=args.seed))
     obs_shapes = {f.key: f.shape for f in source.features.values() if f.name.startswith("observation.")}
     action_dim = source.features["action"].shape[-1]
     windows = make_replay_buffer(source, "sequence", batch_size=64, seq_len=10, split="train", seed=args.seed)

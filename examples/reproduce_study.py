@@ -23,21 +23,17 @@ import statistics
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
-from manipagents.data.cache import resolve_cache_dir
-from manipagents.envs.collect import collect_dataset
+from manipagents.envs.collect import cached_demonstrations
 
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
 # the paper uses the PH hyperparameters for its Can-Paired dataset's proficient operator
 PRESET_TYPE = {"ph": "ph", "mh": "mh", "mg": "mg", "paired": "ph"}
 
 
-def dataset_path(name: str, episodes: int, seed: int = 0) -> Path:
+def dataset_path(name: str, episodes: int) -> Path:
     """Generate (once) and return the dataset ``<task>_<recipe>``."""
     task, recipe = name.split("_")
-    path = resolve_cache_dir(None) / "study" / f"{TASKS[task]}-{recipe}-{episodes}ep-seed{seed}"
-    if not (path / "meta" / "info.json").is_file():
-        collect_dataset(TASKS[task], recipe, episodes, "low_dim", path, workers=2, seed=seed, overwrite=True)
-    return path
+    return cached_demonstrations(TASKS[task], recipe, episodes)
 
 
 def run_one(job: dict) -> dict:

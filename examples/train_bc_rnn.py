@@ -31,9 +31,8 @@ from pathlib import Path
 
 import torch
 
-from manipagents.data.cache import resolve_cache_dir
 from manipagents.envs import make_env
-from manipagents.envs.collect import collect_dataset
+from manipagents.envs.collect import cached_demonstrations
 from manipagents.trainers import apply_overrides, get_preset, train
 
 
@@ -59,12 +58,6 @@ def parse_args() -> argparse.Namespace:
     return parser.parse_args()
 
 
-def demonstrations(profile: str, episodes: int, seed: int) -> Path:
-    """The scripted Lift dataset of ``profile``, collected once and then reused from the cache."""
-    path = resolve_cache_dir(None) / "demonstrations" / f"Lift-{profile}-low_dim-{episodes}ep-seed{seed}"
-    if not (path / "meta" / "info.json").is_file():
-        collect_dataset("Lift", profile, episodes, "low_dim", path, workers=2, seed=seed, overwrite=True)
-    return path
 
 
 def can_render() -> bool:
@@ -80,7 +73,7 @@ def can_render() -> bool:
 def main() -> None:
     args = parse_args()
     torch.set_num_threads(args.threads)
-    dataset = args.dataset or demonstrations(args.preset, args.episodes, args.seed)
+    dataset = args.dataset or cached_demonstrations("Lift", args.preset, args.episodes, seed=args.seed)
     config = apply_overrides(
         get_preset(f"bc_rnn/low_dim/{args.preset}"),
         [

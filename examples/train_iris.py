@@ -26,8 +26,7 @@ import argparse
 import importlib.util
 from pathlib import Path
 
-from manipagents.data.cache import resolve_cache_dir
-from manipagents.envs.collect import collect_dataset
+from manipagents.envs.collect import cached_demonstrations
 from manipagents.trainers import (
     apply_overrides,
     get_preset,
@@ -56,12 +55,6 @@ def parse_args() -> argparse.Namespace:
     return parser.parse_args()
 
 
-def demonstrations(profile: str, episodes: int, seed: int) -> Path:
-    """The scripted Lift dataset of ``profile``, collected once and then reused from the cache."""
-    path = resolve_cache_dir(None) / "demonstrations" / f"Lift-{profile}-low_dim-{episodes}ep-seed{seed}"
-    if not (path / "meta" / "info.json").is_file():
-        collect_dataset("Lift", profile, episodes, "low_dim", path, workers=2, seed=seed, overwrite=True)
-    return path
 
 
 def rollout_video(run: Path) -> Path | None:
@@ -82,7 +75,7 @@ def rollout_video(run: Path) -> Path | None:
 
 def main() -> None:
     args = parse_args()
-    dataset = args.dataset or demonstrations(args.preset, args.episodes, args.seed)
+    dataset = args.dataset or cached_demonstrations("Lift", args.preset, args.episodes, seed=args.seed)
     overrides = [
         f"dataset={dataset}",
         f"seed={args.seed}",

@@ -46,7 +46,7 @@ from manipagents.envs.demonstrators import make_demonstrator, mg_profile
 from manipagents.envs.demonstrators.profiles import PROFILES, QUALITIES
 from manipagents.envs.registry import TASKS, default_horizon, resolve_task
 
-__all__ = ["collect_dataset", "add_collect_arguments", "run_collect", "plan_episodes", "EpisodeSpec", "RECIPES"]
+__all__ = ["collect_dataset", "cached_demonstrations", "add_collect_arguments", "run_collect", "plan_episodes", "EpisodeSpec", "RECIPES"]
 
 RECIPES = ("ph", "better", "okay", "worse", "mh", "paired", "mg")
 MG_LENGTH = 150
@@ -376,3 +376,21 @@ def run_collect(args: argparse.Namespace) -> int:
     )
     print(f"wrote {root}")
     return 0
+
+
+def cached_demonstrations(
+    task: str, profile: str, episodes: int, *, obs_mode: str = "low_dim", seed: int = 0, workers: int = 2
+) -> Path:
+    """The dataset ``collect_dataset(task, profile, episodes, obs_mode, seed=seed)``, collected once.
+
+    It lives under ``<cache dir>/demonstrations/<task>-<profile>-<obs_mode>-<episodes>ep-seed<seed>``
+    (the cache dir of :func:`manipagents.data.cache.resolve_cache_dir`) and later calls
+    reuse it.
+    """
+    from manipagents.data.cache import resolve_cache_dir
+
+    name = f"{resolve_task(task)}-{profile}-{obs_mode}-{episodes}ep-seed{seed}"
+    path = resolve_cache_dir(None) / "demonstrations" / name
+    if not (path / "meta" / "info.json").is_file():
+        collect_dataset(task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True)
+    return path
