@@ -6,7 +6,7 @@ runs of ``--steps`` steps (resets are not timed). robosuite 1.5.2 needs ``mujoco
 it runs in its own virtualenv: pass its interpreter with ``--robosuite-python`` (or the
 ``ROBOSUITE_PYTHON`` environment variable); without one that row is skipped.
 
-    python benchmarks/env_throughput.py --robosuite-python /path/to/venv/bin/python
+    python benchmarks/env_throughput.py --robosuite-python robosuite-venv/bin/python
 
 Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasps; TorchRL
 ``make_env``; two 84x84 cameras), dm_control

@@ -11,9 +11,9 @@ from manipagents.trainers import get_preset, save_config
 
 
 def test_print_config_applies_overrides_to_a_preset(capsys):
-    assert main(["train", "bc_rnn/low_dim/mh", "dataset=/data/lift_mh", "env=Lift", "train.num_epochs=5", "--print-config"]) == 0
+    assert main(["train", "bc_rnn/low_dim/mh", "dataset=data/lift_mh", "env=Lift", "train.num_epochs=5", "--print-config"]) == 0
     config = json.loads(capsys.readouterr().out)
-    assert (config["algorithm"], config["dataset"], config["env"], config["dataset_type"]) == ("bc_rnn", "/data/lift_mh", "Lift", "mh")
+    assert (config["algorithm"], config["dataset"], config["env"], config["dataset_type"]) == ("bc_rnn", "data/lift_mh", "Lift", "mh")
     assert config["train"]["num_epochs"] == 5 and config["algo"]["rnn"]["hidden_size"] == 400
 
 

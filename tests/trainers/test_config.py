@@ -32,7 +32,7 @@ def test_overrides_are_parsed_by_field_type():
             "algo.actor.mlp_dims=[64, 32]",
             "algo.rnn.hidden_size=1000",
             "observation.keys=observation.object,observation.robot0_eef_pos",
-            "dataset=/some/where",
+            "dataset=some/where",
             "env=Lift",
         ],
     )
@@ -44,7 +44,7 @@ def test_overrides_are_parsed_by_field_type():
     assert cfg.algo.actor.mlp_dims == (64, 32)
     assert cfg.algo.rnn.hidden_size == 1000
     assert cfg.observation.keys == ("observation.object", "observation.robot0_eef_pos")
-    assert (cfg.dataset, cfg.env) == ("/some/where", "Lift")
+    assert (cfg.dataset, cfg.env) == ("some/where", "Lift")
     # the input config is not modified
     assert TrainConfig().train.batch_size == 100
 
