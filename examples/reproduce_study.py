@@ -63,9 +63,12 @@ def run_one(job: dict) -> dict:
     result = train(config)
     evaluations = result.selection.evaluations
     tagged = result.selection.epochs()
+    # the paper's score: the best of the periodic evaluations (not the extra evaluation
+    # of the lowest-validation-loss checkpoint made at the end)
+    periodic = [e.success_rate for epoch, e in evaluations.items() if epoch % job["eval_every"] == 0]
     return {
         **{k: job[k] for k in ("algorithm", "dataset", "seed")},
-        "max_success": max(e.success_rate for e in evaluations.values()),
+        "max_success": max(periodic),
         "selected": {
             tag: evaluations[epoch].success_rate for tag, epoch in tagged.items() if epoch in evaluations
         },
