@@ -2,12 +2,15 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import torch
 from tensordict.nn import ProbabilisticTensorDictSequential
+from tensordict.utils import NestedKey
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["cosine_distance", "is_distributional", "masked_mean"]
+__all__ = ["TransitionKeys", "cosine_distance", "is_distributional", "masked_mean"]
 
 
 def masked_mean(value: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -35,3 +38,21 @@ def cosine_distance(prediction: torch.Tensor, target: torch.Tensor) -> torch.Ten
 def is_distributional(actor: nn.Module) -> bool:
     """Whether ``actor`` outputs an action distribution (a ``ProbabilisticActor`` or similar)."""
     return isinstance(actor, ProbabilisticTensorDictSequential)
+
+
+@dataclass
+class TransitionKeys:
+    """Batch entries read by the transition losses (BCQ, CQL); ``reward``, ``terminated``
+    and ``discount`` live under ``"next"``.
+
+    Attributes:
+        action: the dataset action. Defaults to ``"action"``.
+        reward: reward (n-step sum). Defaults to ``"reward"``.
+        terminated: cuts the bootstrap. Defaults to ``"terminated"``.
+        discount: per-sample discount (``gamma ** n``), optional. Defaults to ``"discount"``.
+    """
+
+    action: NestedKey = "action"
+    reward: NestedKey = "reward"
+    terminated: NestedKey = "terminated"
+    discount: NestedKey = "discount"

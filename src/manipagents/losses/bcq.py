@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
+
+from manipagents.losses._utils import TransitionKeys
 
 from manipagents.modules.critics import PerturbationActor, PolicySampler, QEnsemble, bellman_target, evaluation_mode
 from manipagents.modules.vae import VAE
@@ -88,21 +89,7 @@ class BCQLoss(LossModule):
         >>> (out["loss_action_sampler"] + out["loss_qvalue"]).backward()
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """Batch entries read by the loss; ``reward``, ``terminated`` and ``discount`` live under ``"next"``.
-
-        Attributes:
-            action: the dataset action. Defaults to ``"action"``.
-            reward: reward (n-step sum). Defaults to ``"reward"``.
-            terminated: cuts the bootstrap. Defaults to ``"terminated"``.
-            discount: per-sample discount (``gamma ** n``), optional. Defaults to ``"discount"``.
-        """
-
-        action: NestedKey = "action"
-        reward: NestedKey = "reward"
-        terminated: NestedKey = "terminated"
-        discount: NestedKey = "discount"
+    _AcceptedKeys = TransitionKeys
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys

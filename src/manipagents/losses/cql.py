@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
 from typing import Any
 
 import torch
@@ -18,6 +17,8 @@ from torchrl.modules import ProbabilisticActor, TanhNormal
 from torchrl.modules.distributions.utils import rsample_and_log_prob
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
+
+from manipagents.losses._utils import TransitionKeys
 
 from manipagents.modules.critics import QEnsemble, bellman_target, evaluation_mode
 from manipagents.modules.encoders import ObservationEncoder
@@ -191,21 +192,7 @@ class CQLLoss(LossModule):
         >>> sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
     """
 
-    @dataclass
-    class _AcceptedKeys:
-        """Batch entries read by the loss; ``reward``, ``terminated`` and ``discount`` live under ``"next"``.
-
-        Attributes:
-            action: the dataset action. Defaults to ``"action"``.
-            reward: reward (n-step sum). Defaults to ``"reward"``.
-            terminated: cuts the bootstrap. Defaults to ``"terminated"``.
-            discount: per-sample discount (``gamma ** n``), optional. Defaults to ``"discount"``.
-        """
-
-        action: NestedKey = "action"
-        reward: NestedKey = "reward"
-        terminated: NestedKey = "terminated"
-        discount: NestedKey = "discount"
+    _AcceptedKeys = TransitionKeys
 
     tensor_keys: _AcceptedKeys
     default_keys = _AcceptedKeys
