@@ -9,7 +9,8 @@ std over seeds. The table (markdown) and every run's numbers (JSON) are written 
 
     python examples/reproduce_study.py --algorithms bc,bc_rnn --datasets lift_ph,lift_mh
     python examples/reproduce_study.py --algorithms bc_rnn,hbc,iris --datasets can_paired --jobs 2
-    python examples/reproduce_study.py --epochs 60 --steps-per-epoch 50 algo.lr=1e-3  # overrides for every run
+    python examples/reproduce_study.py --epochs 60 --steps-per-epoch 50 train.batch_size=64  # every run
+    python examples/reproduce_study.py --algorithms bc,bcq bc:algo.lr=1e-3  # only the BC runs
 
 Datasets are generated once by the scripted demonstrators (``<task>_<recipe>``, recipes
 ``ph``, ``mh``, ``mg``, ``paired``) and reused from the cache.
@@ -36,6 +37,18 @@ def dataset_path(name: str, episodes: int) -> Path:
     return cached_demonstrations(TASKS[task], recipe, episodes)
 
 
+def overrides_for(algorithm: str, overrides: list[str]) -> list[str]:
+    """The overrides that apply to ``algorithm``: unprefixed ones and ``<algorithm>:key=value``."""
+    selected = []
+    for override in overrides:
+        prefix, sep, rest = override.partition(":")
+        if not sep or "=" in prefix:
+            selected.append(override)
+        elif prefix == algorithm:
+            selected.append(rest)
+    return selected
+
+
 def run_one(job: dict) -> dict:
     """Train one (algorithm, dataset, seed) run in this process; return its scores."""
     import torch
@@ -57,7 +70,7 @@ def run_one(job: dict) -> dict:
             "logging.progress=false",
             f"output_dir={job['out'] / 'runs'}",
             f"name={job['algorithm']}-{job['dataset']}-s{job['seed']}",
-            *job["overrides"],
+            *overrides_for(job["algorithm"], job["overrides"]),
         ],
     )
     result = train(config)
@@ -105,8 +118,8 @@ def main() -> None:
     parser.add_argument("--rollouts", type=int, default=20, help="R (paper: 50)")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
     parser.add_argument("--out", type=Path, default=Path("results"))
-    parser.add_argument("overrides", nargs="*", help="key=value config overrides applied to every run")
-    args = parser.parse_args()
+    parser.add_argument("overrides", nargs="*", help="key=value config overrides for every run, or algorithm:key=value for one algorithm's runs")
+    args = parser.parse_intermixed_args()  # overrides may come before and after options
 
     algorithms, datasets = args.algorithms.split(","), args.datasets.split(",")
     args.out.mkdir(parents=True, exist_ok=True)

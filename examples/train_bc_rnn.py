@@ -31,23 +31,19 @@ from pathlib import Path
 
 import torch
 
-from manipagents.envs import make_env
+from manipagents.envs import can_render_offscreen
 from manipagents.envs.collect import cached_demonstrations
-from manipagents.trainers import apply_overrides, get_preset, train
+from manipagents.trainers import add_budget_arguments, apply_overrides, budget_overrides, get_preset, train
 
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--epochs", type=int, default=60, help="training epochs (paper: 2000)")
-    parser.add_argument("--steps-per-epoch", type=int, default=50, help="gradient steps per epoch (paper: 100)")
-    parser.add_argument("--eval-every", type=int, default=15, help="epochs between rollout evaluations (paper: 50)")
-    parser.add_argument("--rollouts", type=int, default=20, help="rollouts per evaluation (paper: 50)")
+    add_budget_arguments(parser, epochs=60, steps_per_epoch=50, eval_every=15, rollouts=20, horizon=120)
     parser.add_argument("--hidden", type=int, default=128, help="LSTM hidden units (Table 8: 400)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (Table 8: 1e-4)")
     parser.add_argument("--batch-size", type=int, default=64, help="windows per batch (paper: 100)")
     parser.add_argument("--min-std", type=float, default=0.01, help="floor of the GMM scales (Table 8: 1e-4)")
     parser.add_argument("--sample-modes", action="store_true", help="roll out with low-noise mode sampling (App. J)")
-    parser.add_argument("--horizon", type=int, default=120, help="rollout horizon (Table 5: 400)")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="bf16: LSTM in bfloat16 autocast")
     parser.add_argument("--preset", default="ph", choices=("ph", "mh", "mg"), help="Table 8 column")
     parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
@@ -58,16 +54,6 @@ def parse_args() -> argparse.Namespace:
     return parser.parse_args()
 
 
-
-
-def can_render() -> bool:
-    """Whether MuJoCo renders offscreen here (for rollout videos)."""
-    try:
-        make_env("Lift", obs_mode="all", image_size=32).reset()
-        return True
-    except RuntimeError as error:
-        print(f"no rollout video: {error}")
-        return False
 
 
 def main() -> None:
@@ -88,11 +74,8 @@ def main() -> None:
             f"algo.rnn.hidden_size={args.hidden}",
             f"algo.actor.min_std={args.min_std}",
             f"eval.deterministic={not args.sample_modes}",
-            f"eval.every_epochs={args.eval_every}",
-            f"eval.rollouts={args.rollouts}",
-            f"eval.num_envs={min(args.rollouts, 10)}",
-            f"eval.horizon={args.horizon}",
-            f"eval.video={can_render()}",
+            f"eval.video={can_render_offscreen()}",
+            *budget_overrides(args),
         ],
     )
     result = train(config)  # prints the three checkpoints side by side at the end

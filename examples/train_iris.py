@@ -28,7 +28,9 @@ from pathlib import Path
 
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.trainers import (
+    add_budget_arguments,
     apply_overrides,
+    budget_overrides,
     get_preset,
     load_policy,
     record_video,
@@ -41,15 +43,11 @@ from manipagents.trainers.offline import make_eval_env
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--epochs", type=int, default=15, help="training epochs (paper: 2000)")
-    parser.add_argument("--steps-per-epoch", type=int, default=100, help="gradient steps per epoch (paper: 100)")
-    parser.add_argument("--eval-every", type=int, default=5, help="epochs between rollout evaluations (paper: 50)")
-    parser.add_argument("--rollouts", type=int, default=10, help="rollouts per evaluation (paper: 50)")
+    add_budget_arguments(parser, epochs=15, steps_per_epoch=100, eval_every=5, rollouts=10)
     parser.add_argument("--preset", default="mh", choices=("ph", "mh", "mg"), help="Table 13 column")
     parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
     parser.add_argument("--env", help="evaluation task (default: the dataset's)")
     parser.add_argument("--episodes", type=int, default=60, help="episodes of the generated dataset")
-    parser.add_argument("--horizon", type=int, help="rollout length (default: robomimic Table 5)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
     return parser.parse_args()
@@ -80,15 +78,10 @@ def main() -> None:
         f"dataset={dataset}",
         f"seed={args.seed}",
         f"output_dir={args.out}",
-        f"train.num_epochs={args.epochs}",
-        f"train.steps_per_epoch={args.steps_per_epoch}",
-        f"eval.every_epochs={args.eval_every}",
-        f"eval.rollouts={args.rollouts}",
-        f"eval.num_envs={min(args.rollouts, 10)}",
         f"logging.backend={'tensorboard' if importlib.util.find_spec('tensorboard') else 'csv'}",
+        *budget_overrides(args),
     ]
     overrides += [f"env={args.env}"] if args.env else []
-    overrides += [f"eval.horizon={args.horizon}"] if args.horizon else []
     config = apply_overrides(get_preset(f"iris/low_dim/{args.preset}"), overrides)
     result = train(config)
 

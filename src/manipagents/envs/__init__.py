@@ -26,7 +26,12 @@ import gymnasium  # noqa: E402
 from manipagents.envs.base import ManipulationEnv  # noqa: E402
 from manipagents.envs.registry import GYM_IDS, TASKS, default_horizon, resolve_task  # noqa: E402
 from manipagents.envs.tasks import Lift, NutAssemblySquare, PickPlaceCan, Stack  # noqa: E402
-from manipagents.envs.torchrl_env import ManipulationTorchEnv, make_env, reset_to_state  # noqa: E402
+from manipagents.envs.torchrl_env import (  # noqa: E402
+    ManipulationTorchEnv,
+    can_render_offscreen,
+    make_env,
+    reset_to_state,
+)
 
 __all__ = [
     "ManipulationEnv",
@@ -38,6 +43,7 @@ __all__ = [
     "GYM_IDS",
     "resolve_task",
     "default_horizon",
+    "can_render_offscreen",
     "make_env",
     "reset_to_state",
     "ManipulationTorchEnv",

@@ -31,7 +31,7 @@ from manipagents.envs.base import ManipulationEnv
 from manipagents.envs.registry import TASKS, default_horizon, resolve_task
 from manipagents.envs.transforms.domain_randomization import DomainRandomizationConfig, DomainRandomizer
 
-__all__ = ["ManipulationTorchEnv", "make_env", "reset_to_state"]
+__all__ = ["ManipulationTorchEnv", "make_env", "reset_to_state", "can_render_offscreen"]
 
 _IMAGE_SUFFIX = "_image"
 
@@ -273,3 +273,23 @@ def reset_to_state(env: EnvBase, state: Any) -> TensorDictBase:
             f"got {tuple(state.shape)}"
         )
     return env.reset(list_of_kwargs=[{"state": s} for s in state.reshape(-1, state.shape[-1])])
+
+
+def can_render_offscreen(task: str = "Lift") -> bool:
+    """Whether MuJoCo renders camera observations here (an EGL/OSMesa context can be made).
+
+    Examples:
+        >>> isinstance(can_render_offscreen(), bool)
+        True
+    """
+    try:
+        env = make_env(task, obs_mode="all", image_size=32)
+    except RuntimeError:
+        return False
+    try:
+        env.reset()
+        return True
+    except RuntimeError:
+        return False
+    finally:
+        env.close()

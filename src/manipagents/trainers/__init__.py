@@ -37,6 +37,7 @@ from manipagents.trainers.config import (
     register_algorithm_config,
     save_config,
 )
+from manipagents.trainers.budget import add_budget_arguments, budget_overrides
 from manipagents.trainers.cores import configure_cores
 from manipagents.trainers.distributed import DistributedContext, init_distributed
 from manipagents.trainers.evaluation import RolloutPolicy, evaluate, record_video
@@ -91,6 +92,8 @@ __all__ = [
     "config_from_dict",
     "config_to_dict",
     "configure_cores",
+    "add_budget_arguments",
+    "budget_overrides",
     "data_spec",
     "evaluate",
     "get_preset",
