@@ -1,6 +1,6 @@
 """Run the robomimic study's comparison on our simulated datasets and tabulate it.
 
-For every algorithm × dataset × seed, the ``<algorithm>/low_dim/<type>`` preset (the
+For every algorithm × dataset × seed, the ``<algorithm>/<obs mode>/<type>`` preset (the
 paper's hyperparameter tables) is trained with a CPU-sized version of the App. B.2
 protocol (N epochs × M gradient steps, R rollouts every E epochs). As in the paper, a
 run scores the maximum success rate over its evaluations, and a cell reports the mean ±
@@ -11,6 +11,7 @@ std over seeds. The table (markdown) and every run's numbers (JSON) are written 
     python examples/reproduce_study.py --algorithms bc_rnn,hbc,iris --datasets can_paired --jobs 2
     python examples/reproduce_study.py --epochs 60 --steps-per-epoch 50 train.batch_size=64  # every run
     python examples/reproduce_study.py --algorithms bc,bcq bc:algo.lr=1e-3  # only the BC runs
+    python examples/reproduce_study.py --algorithms bc_rnn --obs-mode image observation.crop_size=null
 
 Datasets are generated once by the scripted demonstrators (``<task>_<recipe>``, recipes
 ``ph``, ``mh``, ``mg``, ``paired``) and reused from the cache.
@@ -31,10 +32,10 @@ TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
 PRESET_TYPE = {"ph": "ph", "mh": "mh", "mg": "mg", "paired": "ph"}
 
 
-def dataset_path(name: str, episodes: int) -> Path:
-    """Generate (once) and return the dataset ``<task>_<recipe>``."""
+def dataset_path(name: str, episodes: int, obs_mode: str = "low_dim") -> Path:
+    """Generate (once) and return the dataset ``<task>_<recipe>`` (with cameras for ``image``)."""
     task, recipe = name.split("_")
-    return cached_demonstrations(TASKS[task], recipe, episodes)
+    return cached_demonstrations(TASKS[task], recipe, episodes, obs_mode=obs_mode)
 
 
 def overrides_for(algorithm: str, overrides: list[str]) -> list[str]:
@@ -58,7 +59,7 @@ def run_one(job: dict) -> dict:
     torch.set_num_threads(1)
     recipe = job["dataset"].split("_")[1]
     config = apply_overrides(
-        get_preset(f"{job['algorithm']}/low_dim/{PRESET_TYPE[recipe]}"),
+        get_preset(f"{job['algorithm']}/{job['obs_mode']}/{PRESET_TYPE[recipe]}"),
         [
             f"dataset={job['path']}",
             f"seed={job['seed']}",
@@ -112,6 +113,7 @@ def main() -> None:
     parser.add_argument("--datasets", default="lift_ph,lift_mh", help="comma-separated <task>_<recipe>")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per generated dataset")
+    parser.add_argument("--obs-mode", default="low_dim", choices=("low_dim", "image"), help="preset family and data")
     parser.add_argument("--epochs", type=int, default=20, help="N (paper: 2000)")
     parser.add_argument("--steps-per-epoch", type=int, default=100, help="M (paper: 100)")
     parser.add_argument("--eval-every", type=int, default=5, help="E (paper: 50)")
@@ -123,19 +125,19 @@ def main() -> None:
 
     algorithms, datasets = args.algorithms.split(","), args.datasets.split(",")
     args.out.mkdir(parents=True, exist_ok=True)
-    paths = {name: dataset_path(name, args.episodes) for name in datasets}
+    paths = {name: dataset_path(name, args.episodes, args.obs_mode) for name in datasets}
     jobs = [
         {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "epochs": args.epochs,
-         "steps": args.steps_per_epoch, "eval_every": args.eval_every, "rollouts": args.rollouts, "out": args.out,
+         "steps": args.steps_per_epoch, "eval_every": args.eval_every, "rollouts": args.rollouts, "out": args.out, "obs_mode": args.obs_mode,
          "overrides": args.overrides}
         for d in datasets for a in algorithms for s in args.seeds.split(",")
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         results = list(pool.map(run_one, jobs))
-    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}"
+    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}" + ("_image" if args.obs_mode == "image" else "")
     (args.out / f"{stem}.json").write_text(json.dumps(results, indent=1))
     markdown = table(results, algorithms, datasets)
-    protocol = (f"N={args.epochs} epochs × M={args.steps_per_epoch} steps, R={args.rollouts} rollouts every "
+    protocol = (f"{args.obs_mode} observations, N={args.epochs} epochs × M={args.steps_per_epoch} steps, R={args.rollouts} rollouts every "
                 f"E={args.eval_every} epochs, {args.episodes}-episode datasets, seeds {args.seeds}"
                 + (f", overrides: {' '.join(args.overrides)}" if args.overrides else ""))
     (args.out / f"{stem}.md").write_text(f"Max success rate (%) over training; {protocol}.\n\n{markdown}\n")

@@ -37,7 +37,7 @@ def lift_ph(tmp_path_factory):
 def test_lerobot_dataset_loads_the_rolled_out_values(lift_ph):
     dataset = lerobot_dataset.LeRobotDataset("local/lift_ph", root=lift_ph)
     assert dataset.num_episodes == 3 and dataset.fps == 20
-    expected = [_frames(_rollout(("Lift", "low_dim", 84, spec))[1]) for spec in plan_episodes("Lift", "ph", 3, 7)]
+    expected = [_frames(_rollout(("Lift", "low_dim", 84, spec, 0.0))[1]) for spec in plan_episodes("Lift", "ph", 3, 7)]
     assert len(dataset) == sum(len(e["action"]) for e in expected)
     index = 0
     for episode, frames in enumerate(expected):
@@ -81,6 +81,30 @@ def test_episode_info_and_meta(lift_ph):
     assert sorted(side["splits"]["train"] + side["splits"]["valid"]) == [0, 1, 2]
 
 
+def test_action_dropping_executes_the_last_executed_action_instead_of_a_dropped_command(tmp_path):
+    root = collect_dataset("Lift", "ph", 2, "low_dim", tmp_path / "drop", seed=3, show_progress=False,
+                           action_dropping=0.5)
+    assert _sidecar(root)["meta"]["action_dropping"] == 0.5
+    env, dropped, steps = TASKS["Lift"](), 0, 0
+    for _, rows in _table(root).groupby("episode_index"):
+        states, commands = np.stack(rows["state"].to_numpy()), np.stack(rows["action"].to_numpy())
+        executed = commands[0]
+        for t in range(len(commands) - 1):
+            env.reset(options={"state": states[t]})
+            env.step(commands[t])
+            if np.array_equal(env.get_state(), states[t + 1]):
+                executed = commands[t]
+            else:  # the command was dropped: the last executed action explains the next state
+                env.reset(options={"state": states[t]})
+                env.step(executed)
+                np.testing.assert_array_equal(env.get_state(), states[t + 1])
+                dropped += int(t > 0)
+            steps += int(t > 0)
+        assert rows["next.success"].iloc[-1]
+    # p = 0.5 per step after the first: within 4 standard deviations of the binomial
+    assert abs(dropped - 0.5 * steps) < 4 * np.sqrt(0.25 * steps), (dropped, steps)
+
+
 def test_mh_recipe_filter_keys_and_stratified_split(tmp_path):
     root = collect_dataset("Lift", "mh", 12, "low_dim", tmp_path / "mh", seed=1, show_progress=False)
     side = _sidecar(root)
@@ -121,7 +145,7 @@ def test_image_dataset_stores_exact_frames(tmp_path):
                            show_progress=False)
     dataset = lerobot_dataset.LeRobotDataset("local/img", root=root)
     spec = plan_episodes("Stack", "ph", 1, 0)[0]
-    frames = _frames(_rollout(("Stack", "all", 32, spec))[1])
+    frames = _frames(_rollout(("Stack", "all", 32, spec, 0.0))[1])
     for t in (0, len(dataset) - 1):
         image = dataset[t]["observation.images.robot0_eye_in_hand"]  # float CHW in [0, 1]
         np.testing.assert_array_equal(
@@ -141,7 +165,7 @@ def test_same_seed_same_dataset_with_workers_and_video(tmp_path):
     assert _sidecar(one) == _sidecar(two)
     video = lerobot_dataset.LeRobotDataset("local/one", root=one, video_backend="pyav")  # torchcodec needs system FFmpeg
     spec = plan_episodes("Lift", "mh", 6, 3)[0]
-    frames = _frames(_rollout(("Lift", "all", 32, spec))[1])
+    frames = _frames(_rollout(("Lift", "all", 32, spec, 0.0))[1])
     decoded = (video[3]["observation.images.agentview"].permute(1, 2, 0).numpy() * 255).astype(float)
     assert np.abs(decoded - frames["observation.images.agentview"][3]).mean() < 8  # lossy mp4
 

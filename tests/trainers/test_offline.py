@@ -167,3 +167,20 @@ def test_each_optimiser_applies_only_the_gradients_of_its_own_terms():
     assert torch.allclose(loss.b.bias, before["b.bias"] - grad_b[1])
     assert torch.allclose(loss.a.weight, before["a.weight"] - grad_a[0])
     assert torch.allclose(loss.a.bias, before["a.bias"] - grad_a[1])
+
+
+def test_init_weights_starts_a_fresh_run_from_a_checkpoints_networks(tmp_path):
+    source = SyntheticSource()
+    first = train(tiny_config("bc/low_dim/ph", tmp_path), source=source, run_dir=tmp_path / "first")
+    start = _params(first.run_dir)
+    # learning rate 0: the fine-tuned networks must stay exactly the initial ones
+    tuned = train(
+        tiny_config("bc/low_dim/ph", tmp_path, "algo.lr=0.0", "seed=5",
+                    f"train.init_weights={first.run_dir / 'checkpoints' / 'last.pt'}"),
+        source=source, run_dir=tmp_path / "tuned",
+    )
+    assert all(torch.equal(start[k], _params(tuned.run_dir)[k]) for k in start)
+    assert len(tuned.history) == len(first.history)  # the epochs started afresh
+    scratch = train(tiny_config("bc/low_dim/ph", tmp_path, "algo.lr=0.0", "seed=5"), source=source,
+                    run_dir=tmp_path / "scratch")
+    assert not all(torch.equal(start[k], _params(scratch.run_dir)[k]) for k in start)

@@ -131,10 +131,14 @@ def _env(task: str, obs_mode: str, image_size: int, terminate: bool) -> Manipula
     return _ENVS[key]
 
 
-def _rollout_once(task: str, env_obs: str, image_size: int, spec: EpisodeSpec, attempt: int) -> tuple[dict, bool]:
+def _rollout_once(
+    task: str, env_obs: str, image_size: int, spec: EpisodeSpec, attempt: int, action_dropping: float
+) -> tuple[dict, bool]:
     env = _env(task, env_obs, image_size, not spec.fixed_length)
     env_seed = spec.seed if attempt == 0 else _seed(spec.seed, attempt)
     obs, info = env.reset(seed=env_seed)
+    drops = np.random.default_rng(_seed(env_seed, 2))
+    executed = None
     profile = mg_profile(spec.competence) if spec.profile == "mg" else spec.profile
     operator = make_demonstrator(task, profile, seed=_seed(env_seed, 1), operator=spec.operator)
     operator.reset(obs)
@@ -146,7 +150,10 @@ def _rollout_once(task: str, env_obs: str, image_size: int, spec: EpisodeSpec, a
         action = operator.act(obs)
         for name, value in obs.items():
             frames[name].append(value)
-        obs, reward, terminated, _, info = env.step(action)
+        # Zhu et al. App. B.A: the command is executed with probability 1 - p, else the last executed one
+        if executed is None or drops.random() >= action_dropping:
+            executed = action
+        obs, reward, terminated, _, info = env.step(executed)
         extra["action"].append(action)
         extra["state"].append(state)
         extra["reward"].append(reward)
@@ -159,11 +166,11 @@ def _rollout_once(task: str, env_obs: str, image_size: int, spec: EpisodeSpec, a
             "env_seed": env_seed}, ever_success
 
 
-def _rollout(args: tuple[str, str, int, EpisodeSpec]) -> tuple[EpisodeSpec, dict, dict]:
+def _rollout(args: tuple[str, str, int, EpisodeSpec, float]) -> tuple[EpisodeSpec, dict, dict]:
     """One episode (worker entry point): redo failures unless the recipe keeps them."""
-    task, env_obs, image_size, spec = args
+    task, env_obs, image_size, spec, action_dropping = args
     for attempt in range(MAX_REDOS + 1):
-        data, success = _rollout_once(task, env_obs, image_size, spec, attempt)
+        data, success = _rollout_once(task, env_obs, image_size, spec, attempt, action_dropping)
         if success or spec.keep_failures:
             break
     length = len(data["action"])
@@ -287,6 +294,7 @@ def collect_dataset(
     *,
     image_size: int = 84,
     overwrite: bool = False,
+    action_dropping: float = 0.0,
 ) -> Path:
     """Roll out a recipe's scripted operators and write a LeRobot v3.0 dataset at ``out``.
 
@@ -303,6 +311,10 @@ def collect_dataset(
         show_progress: tqdm progress bar.
         image_size: camera image height and width.
         overwrite: replace an existing dataset at ``out``.
+        action_dropping: the operators act through Zhu et al.'s action dropping (App. B.A):
+            each commanded action reaches the simulator with probability ``1 - p``,
+            otherwise the last executed one is executed again. The dataset records the
+            commanded actions (what a policy acting under dropping has to output).
 
     Returns:
         the dataset folder.
@@ -316,6 +328,8 @@ def collect_dataset(
         raise ValueError(f"obs_mode must be 'low_dim' or 'image', got {obs_mode!r}")
     if workers < 1:
         raise ValueError(f"workers must be at least 1, got {workers}")
+    if not 0.0 <= action_dropping < 1.0:
+        raise ValueError(f"action_dropping must be in [0, 1), got {action_dropping}")
     specs = plan_episodes(task, profile, episodes, seed)
     env_obs = "all" if obs_mode == "image" else "low_dim"
     template = TASKS[task](obs_mode=env_obs, image_size=image_size)
@@ -323,7 +337,7 @@ def collect_dataset(
         out, fps=FPS, features=_features(template), robot_type="manipagents_parallel_gripper",
         image_mode=image_mode, overwrite=overwrite,
     )
-    jobs = [(task, env_obs, image_size, spec) for spec in specs]
+    jobs = [(task, env_obs, image_size, spec, action_dropping) for spec in specs]
     progress = tqdm(total=len(jobs), desc=f"collect {task} {profile}", disable=not show_progress, unit="ep")
     pool = multiprocessing.get_context("spawn").Pool(workers) if workers > 1 else None
     try:
@@ -342,6 +356,7 @@ def collect_dataset(
                 },
                 "profile": profile,
                 "seed": seed,
+                "action_dropping": action_dropping,
             }
             return writer.finalize(splits=splits, filter_keys=filter_keys, meta=meta)
     finally:
@@ -363,6 +378,7 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
     parser.add_argument("--image-mode", default="video", choices=("video", "image"), help="camera storage")
     parser.add_argument("--image-size", type=int, default=84, help="camera image size")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset")
+    parser.add_argument("--action-dropping", type=float, default=0.0, help="probability p of dropping a commanded action")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
     return parser
 
@@ -372,25 +388,36 @@ def run_collect(args: argparse.Namespace) -> int:
     root = collect_dataset(
         args.task, args.profile, args.episodes, args.obs, args.out, workers=args.workers, seed=args.seed,
         image_mode=args.image_mode, show_progress=not args.no_progress, image_size=args.image_size,
-        overwrite=args.overwrite,
+        overwrite=args.overwrite, action_dropping=args.action_dropping,
     )
     print(f"wrote {root}")
     return 0
 
 
 def cached_demonstrations(
-    task: str, profile: str, episodes: int, *, obs_mode: str = "low_dim", seed: int = 0, workers: int = 2
+    task: str,
+    profile: str,
+    episodes: int,
+    *,
+    obs_mode: str = "low_dim",
+    seed: int = 0,
+    workers: int = 2,
+    action_dropping: float = 0.0,
 ) -> Path:
-    """The dataset ``collect_dataset(task, profile, episodes, obs_mode, seed=seed)``, collected once.
+    """The dataset ``collect_dataset(task, profile, episodes, obs_mode, seed=seed, ...)``, collected once.
 
     It lives under ``<cache dir>/demonstrations/<task>-<profile>-<obs_mode>-<episodes>ep-seed<seed>``
-    (the cache dir of :func:`manipagents.data.cache.resolve_cache_dir`) and later calls
-    reuse it.
+    (plus ``-drop<p>`` with action dropping; the cache dir of
+    :func:`manipagents.data.cache.resolve_cache_dir`) and later calls reuse it.
     """
     from manipagents.data.cache import resolve_cache_dir
 
     name = f"{resolve_task(task)}-{profile}-{obs_mode}-{episodes}ep-seed{seed}"
+    name += f"-drop{action_dropping:g}" if action_dropping else ""
     path = resolve_cache_dir(None) / "demonstrations" / name
     if not (path / "meta" / "info.json").is_file():
-        collect_dataset(task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True)
+        collect_dataset(
+            task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True,
+            action_dropping=action_dropping,
+        )
     return path

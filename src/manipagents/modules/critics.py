@@ -3,7 +3,7 @@
 * :class:`QNetwork` — ``Q(s, a) = MLP([phi(s), a])``, ``phi`` an
   :class:`~manipagents.modules.ObservationEncoder`.
 * :class:`QEnsemble` — ``N`` critics of one architecture with stacked parameters,
-  evaluated in a single ``torch.vmap`` call. A loss registers it with
+  evaluated member by member on views of them. A loss registers it with
   ``convert_to_functional(ensemble, "qvalue_network", create_target_params=True)``, so
   ``torchrl.objectives.SoftUpdate`` maintains the target copy.
 * :class:`PerturbationActor` — BCQ's ``xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)``.
@@ -136,7 +136,7 @@ class QNetwork(nn.Module):
 
 
 class QEnsemble(nn.Module):
-    """``N`` critics with stacked parameters, evaluated in one vmapped call.
+    """``N`` critics with stacked parameters, evaluated member by member.
 
     ``ensemble(observation, action)`` returns ``[N, *B, *S, 1]``;
     ``ensemble(observation, action, member=i)`` evaluates critic ``i`` alone
@@ -144,6 +144,11 @@ class QEnsemble(nn.Module):
     ``TensorDictParams`` of batch size ``[N]``); swapping them with
     ``params.to_module(ensemble)`` (e.g. for target or detached parameters) works as
     for any module.
+
+    Each member runs on its own slice of the stacked parameters, so its linear layers
+    are the fused ``addmm`` kernels of a plain module: under ``torch.vmap`` they became
+    a batched matmul plus a separate bias add, about 1.1-1.2x slower on CPU for BCQ's
+    10-sample target (2 critics of 300x400 on 100 x 10 state-action pairs).
 
     Args:
         critics: critics of identical architecture; each keeps its own initial values.
@@ -168,19 +173,27 @@ class QEnsemble(nn.Module):
         TensorDict.from_module(base).data.to("meta").to_module(base)
         # kept out of the module tree: it only provides the computation, never the values
         self.__dict__["_base"] = base
+        # where each stacked entry goes in the computation module: (its parameter or buffer dict, name)
+        self._slots = {}
+        for key in self.params.keys(True, True):
+            owner = base.get_submodule(".".join(key[:-1]))
+            self._slots[key] = (owner._parameters if key[-1] in owner._parameters else owner._buffers, key[-1])
 
     def train(self, mode: bool = True) -> QEnsemble:
         self._base.train(mode)
         return super().train(mode)
 
-    def _call(self, params: TensorDictBase, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        with params.to_module(self._base):
-            return self._base(observation, action)
+    def _call(self, member: int, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """Critic ``member`` on views of the current stacked entries (what ``to_module`` would set, without its bookkeeping)."""
+        for key, value in self.params.items(True, True):
+            slots, name = self._slots[key]
+            slots[name] = value[member]
+        return self._base(observation, action)
 
     def forward(self, observation: TensorDictBase, action: torch.Tensor, member: int | None = None) -> torch.Tensor:
         if member is not None:
-            return self._call(self.params[member], observation, action)
-        return torch.vmap(self._call, (0, None, None), randomness="different")(self.params, observation, action)
+            return self._call(member, observation, action)
+        return torch.stack([self._call(i, observation, action) for i in range(self.num_critics)])
 
 
 def make_qvalue_ensemble(

@@ -105,6 +105,8 @@ class TrainingConfig:
         precision: ``"fp32"``, or ``"bf16"`` to run the recurrent cores and image trunks
             in bfloat16 autocast (heads, losses and optimiser states stay float32; see
             :mod:`manipagents.trainers.cores`).
+        init_weights: a checkpoint whose network weights the run starts from (fine-tuning:
+            epochs, optimisers and RNG streams start afresh; the networks must match).
     """
 
     num_epochs: int = 2000
@@ -117,6 +119,7 @@ class TrainingConfig:
     checkpoint_every: int = 1
     num_threads: int | None = None
     precision: Literal["fp32", "bf16"] = "fp32"
+    init_weights: str | None = None
 
 
 @dataclass

@@ -599,6 +599,8 @@ def train(
     spec = data_spec(source, names)
     seed_everything(config.seed)
     parts = build_parts(config, spec, source, device)
+    if config.train.init_weights is not None and checkpoint is None:
+        parts.loss.load_state_dict(load_checkpoint(config.train.init_weights, device)["model"])
     context.broadcast_module(parts.loss)
     seed_everything(derive_seed(config.seed, 0, context.rank))
     normalizer = make_normalizer(config, source, spec)

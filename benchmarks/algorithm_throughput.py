@@ -1,0 +1,521 @@
+"""Training-step throughput of HBC, IRIS, BCQ and CQL: ours vs robomimic 0.3.0 vs a bare PyTorch step.
+
+One step is everything a trainer does per batch except sampling it: the losses, the
+backward passes, every optimiser's step and the target updates —
+
+* ours: :meth:`manipagents.trainers.OfflineTrainer.optimize` with the parts of the
+  ``hbc/low_dim/ph`` / ``iris/low_dim/ph`` presets (Tables 12 and 13), of
+  ``bcq/low_dim/ph`` and ``bcq/low_dim/mg`` (Table 10; perturbation actor on for MG)
+  and of ``cql/low_dim/ph`` (Table 14), set up as ``train()`` does
+  (:func:`~manipagents.trainers.cores.configure_cores`), in float32 and, for the
+  algorithms with an LSTM (HBC, IRIS), with ``train.precision=bf16`` (the LSTM in
+  bfloat16 autocast);
+* robomimic 0.3.0: ``algo.process_batch_for_training`` + ``algo.train_on_batch`` with the
+  same hyperparameters (HBC/IRIS: its paper-config generator's settings, planner latent
+  16 as in the tables; BCQ/CQL: every field read from our preset);
+* bare: the same layers as plain ``nn.Sequential`` / ``nn.LSTM`` modules with fused Adam
+  and the same forward/backward passes: the eager-PyTorch cost of the arithmetic,
+  without any library around it. HBC/IRIS: 2x400 LSTM + linear head, the planner's
+  three 1024x1024 MLPs, for IRIS the BCQ VAE and two 300x400 critics with a 10-sample
+  target, squared-error stand-ins for the losses. BCQ: VAE (encoder and decoder
+  300x400, latent 14, closed-form KL), two 300x400 critics regressed on a 10-sample
+  target from the decoder (through the target perturbation actor for MG, whose actor
+  loss reads critic 1 with detached weights). CQL: tanh-Gaussian 300x400 actor with the
+  entropy weight alpha, two 300x400 critics with a one-sample deterministic backup and
+  the log-sum-exp over 3N = 30 proposals (N uniform, N from pi(.|s), N from pi(.|s')),
+  the Lagrange weight alpha'.
+
+Shapes are robomimic's Lift low-dim ones (19-D observation in 4 entries, 7-D action).
+HBC/IRIS use batches of windows (``[B, T]``, 100 x 10); BCQ/CQL use transition batches
+(``[B]``: observation, next observation, action, reward, terminated, done) of the
+presets' sizes (BCQ 100, CQL 1024) unless ``--batch-size`` is given. Methods run in
+alternating rounds of ``--steps`` steps on pinned threads; per-step medians
+(wall-clock and process CPU time, which stays meaningful on a shared machine with one
+thread) and the ratios are printed.
+Run with ``python benchmarks/algorithm_throughput.py [--algorithms hbc iris bcq cql] [--threads 2] [--rounds 7]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import math
+import statistics
+import time
+from collections.abc import Callable
+from itertools import pairwise
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torch.func import functional_call
+
+LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
+OBS_DIM, ACTION_DIM = sum(LOW_DIM.values()), 7
+SEQUENCE_ALGORITHMS = ("hbc", "iris")  # [B, T] windows, an LSTM actor: the bf16 variant applies
+DATASETS = {"hbc": ("ph",), "iris": ("ph",), "bcq": ("ph", "mg"), "cql": ("ph",)}
+
+
+def preset_name(algorithm: str, dataset: str) -> str:
+    return f"{algorithm}/low_dim/{dataset}"
+
+
+# --------------------------------------------------------------------------- ours
+
+
+def sequence_batch(shapes: dict, b: int, t: int) -> TensorDict:
+    """Windows ``[B, T]`` with subgoals (the last frame of each window), as HBC/IRIS sample them."""
+    obs = {k: torch.randn(b, t, *s) for k, s in shapes.items()}
+    return TensorDict(
+        {
+            **obs,
+            **{("goal", *k): v[:, -1:].expand_as(v).clone() for k, v in obs.items()},
+            "action": torch.rand(b, t, ACTION_DIM) * 2 - 1,
+            "mask": torch.ones(b, t, dtype=torch.bool),
+            "is_init": torch.zeros(b, t, 1, dtype=torch.bool).index_fill_(1, torch.tensor([0]), True),
+            ("next", "reward"): torch.zeros(b, t, 1),
+            ("next", "terminated"): torch.zeros(b, t, 1, dtype=torch.bool),
+            ("next", "done"): torch.zeros(b, t, 1, dtype=torch.bool),
+        },
+        [b, t],
+    )
+
+
+def transition_batch(shapes: dict, b: int) -> TensorDict:
+    """Transitions ``[B]`` (no time dim), as the BCQ/CQL samplers give them."""
+    return TensorDict(
+        {
+            **{k: torch.randn(b, *s) for k, s in shapes.items()},
+            **{("next", *k): torch.randn(b, *s) for k, s in shapes.items()},
+            "action": torch.rand(b, ACTION_DIM) * 2 - 1,
+            ("next", "reward"): torch.zeros(b, 1),
+            ("next", "terminated"): torch.zeros(b, 1, dtype=torch.bool),
+            ("next", "done"): torch.zeros(b, 1, dtype=torch.bool),
+        },
+        [b],
+    )
+
+
+def _as_tuple(key: str | tuple[str, ...]) -> tuple[str, ...]:
+    return (key,) if isinstance(key, str) else tuple(key)
+
+
+def check_transition_batch(loss: nn.Module, batch: TensorDict) -> None:
+    """Fail early if ``batch`` lacks an entry a transition loss reads.
+
+    BCQLoss and CQLLoss declare no ``in_keys``: they read their networks' observation
+    keys at ``s`` and ``s'`` and their ``tensor_keys`` (action, reward, terminated).
+    """
+    keys = loss.tensor_keys
+    obs = {_as_tuple(k) for m in loss.modules() if isinstance(getattr(m, "in_keys", None), list) for k in m.in_keys}
+    needed = {*obs, *(("next", *k) for k in obs), _as_tuple(keys.action)}
+    needed |= {("next", *_as_tuple(keys.reward)), ("next", *_as_tuple(keys.terminated))}
+    missing = needed - {_as_tuple(k) for k in batch.keys(True, True)}
+    if missing:
+        raise KeyError(f"the benchmark batch lacks {sorted(missing)}, which {type(loss).__name__} reads")
+
+
+def ours_step(algorithm: str, dataset: str, batch_size: int, seq_len: int, precision: str) -> Callable[[], object]:
+    from manipagents.trainers import OfflineTrainer, build_algorithm, get_preset
+    from manipagents.trainers.algorithms import DataSpec
+    from manipagents.trainers.config import apply_overrides
+    from manipagents.trainers.cores import configure_cores
+
+    config = apply_overrides(
+        get_preset(preset_name(algorithm, dataset)), [f"train.precision={precision}", f"train.batch_size={batch_size}"]
+    )
+    shapes = {("observation", k): (d,) for k, d in LOW_DIM.items()}
+    spec = DataSpec(shapes, {k: "float32" for k in shapes}, ACTION_DIM)
+    parts = build_algorithm(config, spec, None)
+    configure_cores([parts.loss, parts.policy], bf16=precision == "bf16")  # as train() does
+    if algorithm in SEQUENCE_ALGORITHMS:
+        batch = sequence_batch(shapes, batch_size, seq_len)
+    else:
+        batch = transition_batch(shapes, batch_size)
+        check_transition_batch(parts.loss, batch)
+    trainer = OfflineTrainer(config, parts, spec, train_buffer=None)
+    parts.loss.train()
+    return lambda: trainer.optimize(batch)
+
+
+# --------------------------------------------------------------------------- robomimic
+
+
+def _configure_hierarchical(config, algorithm: str) -> None:
+    algo = config.algo
+    if algorithm == "hbc":
+        planner, obs_groups = algo.planner, [config.observation.actor, config.observation.planner]
+        subgoal_groups = [config.observation.planner.modalities.subgoal]
+    else:
+        planner = algo.value_planner.planner
+        obs_groups = [
+            config.observation.actor, config.observation.value_planner.planner, config.observation.value_planner.value,
+        ]
+        subgoal_groups = [config.observation.value_planner.planner.modalities.subgoal]
+    for group in [g.modalities.obs for g in obs_groups] + subgoal_groups:
+        group.low_dim, group.rgb = list(LOW_DIM), []
+    # robomimic 0.3.0 writes the actor's goal keys to obs_config.actor["goal"] instead of
+    # ["modalities"]["goal"], so its HBC/IRIS actor silently ignores the subgoal; declare
+    # them where the actor reads them, for the goal-conditioned actor of the paper (App. C.1)
+    config.observation.actor.modalities.goal.low_dim = list(LOW_DIM)
+    algo.actor.optim_params.policy.learning_rate.initial = 1e-3
+    algo.actor.rnn.hidden_dim = 400
+    algo.actor.actor_layer_dims = ()
+    planner.optim_params.goal_network.learning_rate.initial = 1e-3
+    vae = planner.vae
+    vae.enabled, vae.kl_weight, vae.latent_dim = True, 5e-4, 16
+    vae.prior.learn = vae.prior.is_conditioned = vae.prior.use_gmm = vae.prior.gmm_learn_weights = True
+    vae.prior.gmm_num_modes = 10
+    vae.encoder_layer_dims = vae.decoder_layer_dims = vae.prior_layer_dims = (1024, 1024)
+    if algorithm == "iris":
+        value = algo.value_planner.value
+        value.optim_params.critic.learning_rate.initial = 1e-3
+        value.optim_params.action_sampler.learning_rate.initial = 1e-4
+        value.target_tau = 5e-4
+        value.action_sampler.vae.kl_weight = 0.5
+        value.action_sampler.vae.latent_dim = 16
+
+
+def _configure_bcq(config, ours) -> None:
+    """robomimic's BCQ settings from our ``BCQConfig`` (Table 10)."""
+    if ours.action_sampler != "vae" or ours.vae_prior != "normal":
+        raise ValueError("the robomimic BCQ mapping covers the VAE sampler with a N(0, I) prior (low-dim PH / MG presets)")
+    algo = config.algo
+    algo.optim_params.critic.learning_rate.initial = ours.critic_lr
+    algo.optim_params.action_sampler.learning_rate.initial = ours.action_sampler_lr
+    algo.optim_params.actor.learning_rate.initial = ours.actor_lr
+    algo.discount, algo.n_step, algo.target_tau = ours.gamma, ours.n_step, ours.tau
+    algo.infinite_horizon = ours.infinite_horizon
+    algo.critic.layer_dims = tuple(ours.critic_dims)
+    algo.critic.ensemble.n, algo.critic.ensemble.weight = ours.num_critics, ours.ensemble_weight
+    algo.critic.num_action_samples = ours.num_action_samples
+    algo.critic.num_action_samples_rollout = ours.num_eval_action_samples
+    algo.critic.max_gradient_norm = ours.max_grad_norm
+    vae = algo.action_sampler.vae
+    vae.latent_dim, vae.kl_weight = ours.vae_latent_dim, ours.vae_kl_weight
+    vae.encoder_layer_dims = vae.decoder_layer_dims = vae.prior_layer_dims = tuple(ours.vae_dims)
+    vae.prior.learn = False
+    algo.actor.enabled = ours.perturbation
+    algo.actor.perturbation_scale, algo.actor.layer_dims = ours.perturbation_scale, tuple(ours.actor_dims)
+
+
+def _configure_cql(config, ours) -> None:
+    """robomimic's CQL settings from our ``CQLConfig`` (Table 14)."""
+    algo = config.algo
+    algo.optim_params.critic.learning_rate.initial = ours.critic_lr
+    algo.optim_params.actor.learning_rate.initial = ours.actor_lr
+    algo.discount, algo.n_step, algo.target_tau = ours.gamma, ours.n_step, ours.tau
+    algo.actor.bc_start_steps = ours.bc_start_steps
+    algo.actor.target_entropy = "default" if ours.target_entropy is None else ours.target_entropy
+    algo.actor.layer_dims = tuple(ours.actor_dims)
+    algo.actor.max_gradient_norm = algo.critic.max_gradient_norm = ours.max_grad_norm
+    algo.critic.layer_dims = tuple(ours.critic_dims)
+    algo.critic.ensemble.n = ours.num_critics
+    algo.critic.num_random_actions = ours.num_random
+    algo.critic.deterministic_backup = ours.deterministic_backup
+    algo.critic.target_q_gap = ours.lagrange_threshold  # None: fixed cql_weight
+    algo.critic.cql_weight = ours.cql_weight
+
+
+def robomimic_step(algorithm: str, dataset: str, batch_size: int, seq_len: int) -> Callable[[], object]:
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.algo import algo_factory
+    from robomimic.config import config_factory
+
+    from manipagents.trainers import get_preset
+
+    config = config_factory(algorithm)
+    t = seq_len if algorithm in SEQUENCE_ALGORITHMS else 1  # BCQ/CQL take index 0 of a length-1 sequence
+    with config.values_unlocked():
+        config.train.seq_length = t
+        config.train.batch_size = batch_size
+        if algorithm in SEQUENCE_ALGORITHMS:
+            _configure_hierarchical(config, algorithm)
+        else:
+            config.observation.modalities.obs.low_dim, config.observation.modalities.obs.rgb = list(LOW_DIM), []
+            configure = _configure_bcq if algorithm == "bcq" else _configure_cql
+            configure(config, get_preset(preset_name(algorithm, dataset)).algo)
+    ObsUtils.initialize_obs_utils_with_config(config)
+    model = algo_factory(algorithm, config, obs_key_shapes={k: (d,) for k, d in LOW_DIM.items()}, ac_dim=ACTION_DIM, device="cpu")
+    model.set_train()
+    b = batch_size
+    batch = {
+        "obs": {k: torch.randn(b, t, d) for k, d in LOW_DIM.items()},
+        "next_obs": {k: torch.randn(b, t, d) for k, d in LOW_DIM.items()},
+        "actions": torch.rand(b, t, ACTION_DIM) * 2 - 1,
+        "rewards": torch.zeros(b, t),
+        "dones": torch.zeros(b, t),
+        "goal_obs": None,
+    }
+    return lambda: model.train_on_batch(model.process_batch_for_training(batch), epoch=0)
+
+
+# --------------------------------------------------------------------------- bare PyTorch
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i, (a, b) in enumerate(pairwise(sizes)):
+        layers.append(nn.Linear(a, b))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+def _adam(groups: list[tuple[list[nn.Module | torch.Tensor], float]]) -> list[torch.optim.Adam]:
+    """One fused Adam per ``(modules or tensors, lr)`` group."""
+    optimizers = []
+    for members, lr in groups:
+        params = [p for m in members for p in (m.parameters() if isinstance(m, nn.Module) else [m])]
+        optimizers.append(torch.optim.Adam(params, lr=lr, fused=True))
+    return optimizers
+
+
+def _soft_update(pairs: list[tuple[nn.Module, nn.Module]], tau: float) -> None:
+    with torch.no_grad():
+        for target, source in pairs:
+            torch._foreach_lerp_(list(target.parameters()), list(source.parameters()), tau)
+
+
+def _frozen(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+    """``module(x)`` with detached parameters (gradients reach ``x`` only)."""
+    return functional_call(module, {k: v.detach() for k, v in module.named_parameters()}, (x,))
+
+
+def bare_hierarchical_step(algorithm: str, batch_size: int, seq_len: int) -> Callable[[], object]:
+    b, t, latent, modes = batch_size, seq_len, 16, 10
+    lstm, head = nn.LSTM(2 * OBS_DIM, 400, 2, batch_first=True), nn.Linear(400, ACTION_DIM)
+    encoder = _mlp([2 * OBS_DIM, 1024, 1024, 2 * latent])
+    decoder = _mlp([latent + OBS_DIM, 1024, 1024, OBS_DIM])
+    prior = _mlp([OBS_DIM, 1024, 1024, modes * (2 * latent + 1)])
+    groups = [[lstm, head], [encoder, decoder, prior]]
+    if algorithm == "iris":
+        sampler_encoder = _mlp([ACTION_DIM + OBS_DIM, 300, 400, 2 * latent])
+        sampler_decoder = _mlp([latent + OBS_DIM, 300, 400, ACTION_DIM])
+        critics = [_mlp([OBS_DIM + ACTION_DIM, 300, 400, 1]) for _ in range(2)]
+        targets = [_mlp([OBS_DIM + ACTION_DIM, 300, 400, 1]) for _ in range(2)]
+        groups += [[sampler_encoder, sampler_decoder], critics]
+    optimizers = [torch.optim.Adam([p for m in g for p in m.parameters()], lr=1e-3, fused=True) for g in groups]
+    obs, goal = torch.randn(b, t, OBS_DIM), torch.randn(b, OBS_DIM)
+    action, next_obs = torch.rand(b, t, ACTION_DIM) * 2 - 1, torch.randn(b, OBS_DIM)
+
+    def step() -> None:
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
+        out, _ = lstm(torch.cat([obs, goal.unsqueeze(1).expand(b, t, OBS_DIM)], -1))
+        loss = (head(out) - action).square().mean()
+        s0 = obs[:, 0]
+        mean, logvar = encoder(torch.cat([goal, s0], -1)).chunk(2, -1)
+        z = mean + (0.5 * logvar).exp() * torch.randn_like(mean)
+        loss = loss + (decoder(torch.cat([z, s0], -1)) - goal).square().mean() + 5e-4 * (prior(s0).square().mean() + logvar.mean())
+        if algorithm == "iris":
+            a0 = action[:, 0]
+            mean, logvar = sampler_encoder(torch.cat([a0, s0], -1)).chunk(2, -1)
+            z = mean + (0.5 * logvar).exp() * torch.randn_like(mean)
+            loss = loss + (sampler_decoder(torch.cat([z, s0], -1)).tanh() - a0).square().mean() + 0.5 * logvar.mean()
+            with torch.no_grad():
+                nxt = next_obs.unsqueeze(1).expand(b, 10, OBS_DIM)
+                candidates = sampler_decoder(torch.cat([torch.randn(b, 10, latent), nxt], -1)).tanh()
+                q = torch.stack([q(torch.cat([nxt, candidates], -1)) for q in targets]).amax(0).amax(1)
+            for critic in critics:
+                loss = loss + (critic(torch.cat([s0, a0], -1)) - q).square().mean()
+        loss.backward()
+        for optimizer in optimizers:
+            optimizer.step()
+        if algorithm == "iris":
+            with torch.no_grad():
+                for target, critic in zip(targets, critics):
+                    torch._foreach_lerp_(list(target.parameters()), list(critic.parameters()), 5e-4)
+
+    return step
+
+
+def bare_bcq_step(dataset: str, batch_size: int) -> Callable[[], object]:
+    """BCQ's passes with the preset's sizes: VAE loss, 10-sample target, critic regression, (MG) actor."""
+    from manipagents.trainers import get_preset
+
+    cfg = get_preset(preset_name("bcq", dataset)).algo
+    b, k, latent = batch_size, cfg.num_action_samples, cfg.vae_latent_dim
+    encoder = _mlp([ACTION_DIM + OBS_DIM, *cfg.vae_dims, 2 * latent])
+    decoder = _mlp([latent + OBS_DIM, *cfg.vae_dims, ACTION_DIM])
+    critics = [_mlp([OBS_DIM + ACTION_DIM, *cfg.critic_dims, 1]) for _ in range(cfg.num_critics)]
+    targets = [copy.deepcopy(c) for c in critics]
+    groups = [([encoder, decoder], cfg.action_sampler_lr), (critics, cfg.critic_lr)]
+    pairs = list(zip(targets, critics))
+    if cfg.perturbation:
+        actor = _mlp([OBS_DIM + ACTION_DIM, *cfg.actor_dims, ACTION_DIM])
+        target_actor = copy.deepcopy(actor)
+        groups.append(([actor], cfg.actor_lr))
+        pairs.append((target_actor, actor))
+    optimizers = _adam(groups)
+    obs, next_obs = torch.randn(b, OBS_DIM), torch.randn(b, OBS_DIM)
+    action = torch.rand(b, ACTION_DIM) * 2 - 1
+    reward, not_done = torch.zeros(b, 1), torch.ones(b, 1)
+    lam = cfg.ensemble_weight
+
+    def perturb(net: nn.Module, s: torch.Tensor, a: torch.Tensor) -> torch.Tensor:
+        return (a + cfg.perturbation_scale * net(torch.cat([s, a], -1)).tanh()).clamp(-1.0, 1.0)
+
+    def step() -> None:
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
+        mean, logvar = encoder(torch.cat([action, obs], -1)).chunk(2, -1)
+        z = mean + (0.5 * logvar).exp() * torch.randn_like(mean)
+        kl = 0.5 * (mean.square() + logvar.exp() - 1.0 - logvar).sum(-1)
+        loss = (decoder(torch.cat([z, obs], -1)).tanh() - action).square().mean() + cfg.vae_kl_weight * kl.mean()
+        with torch.no_grad():
+            nxt = next_obs.unsqueeze(1).expand(b, k, OBS_DIM)
+            candidates = decoder(torch.cat([torch.randn(b, k, latent), nxt], -1)).tanh()
+            if cfg.perturbation:
+                candidates = perturb(target_actor, nxt, candidates)
+            q = torch.stack([target(torch.cat([nxt, candidates], -1)) for target in targets])  # [N, B, K, 1]
+            y = reward + not_done * cfg.gamma * (lam * q.amin(0) + (1 - lam) * q.amax(0)).amax(1)
+        state_action = torch.cat([obs, action], -1)
+        for critic in critics:
+            loss = loss + (critic(state_action) - y).square().mean()
+        if cfg.perturbation:
+            with torch.no_grad():
+                sampled = decoder(torch.cat([torch.randn(b, latent), obs], -1)).tanh()
+            loss = loss - _frozen(critics[0], torch.cat([obs, perturb(actor, obs, sampled)], -1)).mean()
+        loss.backward()
+        for optimizer in optimizers:
+            optimizer.step()
+        _soft_update(pairs, cfg.tau)
+
+    return step
+
+
+def bare_cql_step(batch_size: int) -> Callable[[], object]:
+    """CQL-Lagrange's passes with the preset's sizes: SAC actor + alpha, backup, 3N-sample log-sum-exp, alpha'."""
+    from manipagents.trainers import get_preset
+
+    cfg = get_preset(preset_name("cql", "ph")).algo
+    b, m = batch_size, cfg.num_random
+    actor = _mlp([OBS_DIM, *cfg.actor_dims, 2 * ACTION_DIM])
+    critics = [_mlp([OBS_DIM + ACTION_DIM, *cfg.critic_dims, 1]) for _ in range(cfg.num_critics)]
+    targets = [copy.deepcopy(c) for c in critics]
+    log_alpha, log_alpha_prime = torch.zeros((), requires_grad=True), torch.zeros((), requires_grad=True)
+    optimizers = _adam([([actor], cfg.actor_lr), (critics, cfg.critic_lr), ([log_alpha], cfg.actor_lr), ([log_alpha_prime], cfg.critic_lr)])
+    obs, next_obs = torch.randn(b, OBS_DIM), torch.randn(b, OBS_DIM)
+    action = torch.rand(b, ACTION_DIM) * 2 - 1
+    reward, not_done = torch.zeros(b, 1), torch.ones(b, 1)
+    target_entropy, threshold = -float(ACTION_DIM), cfg.lagrange_threshold
+    uniform_log_density = ACTION_DIM * math.log(0.5)
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+
+    def distribution(s: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc, log_scale = actor(s).chunk(2, -1)
+        return loc.clamp(-9.0, 9.0), log_scale.exp().clamp(0.007, 7.5)
+
+    def sample(loc: torch.Tensor, scale: torch.Tensor, n: int | None = None) -> tuple[torch.Tensor, torch.Tensor]:
+        """tanh-Gaussian ``rsample`` ``[B, (n,) A]`` and log-density ``[B, (n)]``."""
+        if n is not None:
+            loc, scale = loc.unsqueeze(1).expand(b, n, ACTION_DIM), scale.unsqueeze(1).expand(b, n, ACTION_DIM)
+        eps = torch.randn_like(loc)
+        u = loc + scale * eps
+        log_jacobian = 2.0 * (math.log(2.0) - u - nn.functional.softplus(-2.0 * u))
+        return u.tanh(), (-0.5 * eps.square() - scale.log() - half_log_2pi - log_jacobian).sum(-1)
+
+    def step() -> None:
+        for optimizer in optimizers:
+            optimizer.zero_grad(set_to_none=True)
+        loc, scale = distribution(obs)
+        with torch.no_grad():
+            next_loc, next_scale = distribution(next_obs)
+        sampled, log_prob = sample(loc, scale)
+        q_pi = torch.stack([_frozen(c, torch.cat([obs, sampled], -1)) for c in critics]).amin(0).squeeze(-1)
+        loss = (log_alpha.detach().exp() * log_prob - q_pi).mean() - (log_alpha * (log_prob.detach() + target_entropy)).mean()
+        with torch.no_grad():
+            next_action, _ = sample(next_loc, next_scale)
+            next_q = torch.stack([t(torch.cat([next_obs, next_action], -1)) for t in targets]).amin(0)
+            y = reward + not_done * cfg.gamma * next_q
+            current, current_log_prob = sample(loc, scale, m)
+            following, following_log_prob = sample(next_loc, next_scale, m)
+            proposals = torch.cat([torch.rand(b, m, ACTION_DIM) * 2 - 1, current, following], 1)
+            log_densities = torch.cat([torch.full((b, m), uniform_log_density), current_log_prob, following_log_prob], 1)
+        inputs = torch.cat([obs.unsqueeze(1).expand(b, 3 * m + 1, OBS_DIM), torch.cat([action.unsqueeze(1), proposals], 1)], -1)
+        alpha_prime = log_alpha_prime.exp().clamp(0.0, 1e6)
+        conservative = []
+        for critic in critics:
+            q = critic(inputs).squeeze(-1)  # [B, 3N + 1]
+            gap = torch.logsumexp(q[:, 1:] - log_densities, -1).mean() - q[:, 0].mean()
+            loss = loss + (q[:, :1] - y).square().mean() + alpha_prime.detach() * (gap - threshold)
+            conservative.append(gap.detach())
+        loss = loss - (alpha_prime * (torch.stack(conservative) - threshold)).mean()
+        loss.backward()
+        for optimizer in optimizers:
+            optimizer.step()
+        _soft_update(list(zip(targets, critics)), cfg.tau)
+
+    return step
+
+
+def bare_step(algorithm: str, dataset: str, batch_size: int, seq_len: int) -> Callable[[], object]:
+    if algorithm in SEQUENCE_ALGORITHMS:
+        return bare_hierarchical_step(algorithm, batch_size, seq_len)
+    if algorithm == "bcq":
+        return bare_bcq_step(dataset, batch_size)
+    return bare_cql_step(batch_size)
+
+
+# --------------------------------------------------------------------------- timing
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--rounds", type=int, default=7)
+    parser.add_argument("--steps", type=int, default=10, help="steps per method per round")
+    parser.add_argument("--batch-size", type=int, help="samples per batch (default: the preset's, 100 or 1024 for CQL)")
+    parser.add_argument("--seq-len", type=int, default=10, help="window length of HBC/IRIS batches")
+    parser.add_argument("--algorithms", nargs="+", default=list(DATASETS), choices=list(DATASETS))
+    parser.add_argument("--json", help="also write the results to this file")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+
+    from manipagents.trainers import get_preset
+
+    results = {}
+    for algorithm in args.algorithms:
+        for dataset in DATASETS[algorithm]:
+            name = preset_name(algorithm, dataset)
+            batch_size = args.batch_size or get_preset(name).train.batch_size
+            steps = {"ours": ours_step(algorithm, dataset, batch_size, args.seq_len, "fp32")}
+            if algorithm in SEQUENCE_ALGORITHMS:
+                steps["ours_bf16"] = ours_step(algorithm, dataset, batch_size, args.seq_len, "bf16")
+            steps["robomimic"] = robomimic_step(algorithm, dataset, batch_size, args.seq_len)
+            steps["bare"] = bare_step(algorithm, dataset, batch_size, args.seq_len)
+            wall: dict[str, list[float]] = {method: [] for method in steps}
+            cpu: dict[str, list[float]] = {method: [] for method in steps}
+            for step in steps.values():  # warm-up
+                for _ in range(3):
+                    step()
+            for _ in range(args.rounds):
+                for method, step in steps.items():
+                    start, start_cpu = time.perf_counter(), time.process_time()
+                    for _ in range(args.steps):
+                        step()
+                    wall[method].append((time.perf_counter() - start) / args.steps)
+                    cpu[method].append((time.process_time() - start_cpu) / args.steps)
+            results[name] = {"batch_size": batch_size}
+            shape = f"{batch_size} x {args.seq_len}" if algorithm in SEQUENCE_ALGORITHMS else f"{batch_size} transitions"
+            print(f"\n{name} (batch {shape}, {args.threads} threads, median of {args.rounds} rounds x {args.steps} steps)")
+            for clock, times in (("wall", wall), ("process CPU", cpu)):
+                medians = {method: statistics.median(values) for method, values in times.items()}
+                results[name][clock] = {method: 1.0 / value for method, value in medians.items()}
+                print(f" {clock} time:")
+                for method, value in medians.items():
+                    print(
+                        f"  {method:<10} {1e3 * value:8.1f} ms/step  {1.0 / value:6.2f} steps/s  "
+                        f"vs robomimic {medians['robomimic'] / value:.2f}x  vs bare {medians['bare'] / value:.2f}x",
+                        flush=True,
+                    )
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump({"threads": args.threads, "steps_per_s": results}, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()
