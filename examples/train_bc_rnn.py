@@ -27,58 +27,48 @@ rollout videos.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
-
-import torch
 
 from manipagents.envs import can_render_offscreen
 from manipagents.envs.collect import cached_demonstrations
-from manipagents.trainers import add_budget_arguments, apply_overrides, budget_overrides, get_preset, train
+from manipagents.trainers import (
+    add_budget_arguments,
+    add_run_arguments,
+    apply_overrides,
+    budget_overrides,
+    get_preset,
+    run_overrides,
+    train,
+)
 
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_budget_arguments(parser, epochs=60, steps_per_epoch=50, eval_every=15, rollouts=20, horizon=120)
+    add_run_arguments(parser, preset="ph", table="Table 8")
     parser.add_argument("--hidden", type=int, default=128, help="LSTM hidden units (Table 8: 400)")
     parser.add_argument("--lr", type=float, default=1e-3, help="Adam learning rate (Table 8: 1e-4)")
     parser.add_argument("--batch-size", type=int, default=64, help="windows per batch (paper: 100)")
     parser.add_argument("--min-std", type=float, default=0.01, help="floor of the GMM scales (Table 8: 1e-4)")
     parser.add_argument("--sample-modes", action="store_true", help="roll out with low-noise mode sampling (App. J)")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="bf16: LSTM in bfloat16 autocast")
-    parser.add_argument("--preset", default="ph", choices=("ph", "mh", "mg"), help="Table 8 column")
-    parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
-    parser.add_argument("--episodes", type=int, default=100, help="episodes of the generated dataset")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=min(2, torch.get_num_threads()), help="torch threads")
-    parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
     return parser.parse_args()
-
-
 
 
 def main() -> None:
     args = parse_args()
-    torch.set_num_threads(args.threads)
     dataset = args.dataset or cached_demonstrations("Lift", args.preset, args.episodes, seed=args.seed)
-    config = apply_overrides(
-        get_preset(f"bc_rnn/low_dim/{args.preset}"),
-        [
-            f"dataset={dataset}",
-            f"seed={args.seed}",
-            f"output_dir={args.out}",
-            f"train.num_epochs={args.epochs}",
-            f"train.steps_per_epoch={args.steps_per_epoch}",
-            f"train.batch_size={args.batch_size}",
-            f"train.precision={args.precision}",
-            f"algo.lr={args.lr}",
-            f"algo.rnn.hidden_size={args.hidden}",
-            f"algo.actor.min_std={args.min_std}",
-            f"eval.deterministic={not args.sample_modes}",
-            f"eval.video={can_render_offscreen()}",
-            *budget_overrides(args),
-        ],
-    )
-    result = train(config)  # prints the three checkpoints side by side at the end
+    overrides = [
+        *run_overrides(args, dataset),
+        *budget_overrides(args),
+        f"train.batch_size={args.batch_size}",
+        f"train.precision={args.precision}",
+        f"algo.lr={args.lr}",
+        f"algo.rnn.hidden_size={args.hidden}",
+        f"algo.actor.min_std={args.min_std}",
+        f"eval.deterministic={not args.sample_modes}",
+        f"eval.video={can_render_offscreen()}",
+    ]
+    result = train(apply_overrides(get_preset(f"bc_rnn/low_dim/{args.preset}"), overrides))  # prints the 3 checkpoints
     print(f"\nrun folder: {result.run_dir}")
     print(f"learning curves: {result.run_dir / 'learning_curves.png'}")
 

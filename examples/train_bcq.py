@@ -22,43 +22,34 @@ ends with the best-success, lowest-validation-loss and last checkpoints.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
-
-import torch
 
 from manipagents.envs import can_render_offscreen
 from manipagents.envs.collect import cached_demonstrations
-from manipagents.trainers import add_budget_arguments, apply_overrides, budget_overrides, get_preset, train
+from manipagents.trainers import (
+    add_budget_arguments,
+    add_run_arguments,
+    apply_overrides,
+    budget_overrides,
+    get_preset,
+    run_overrides,
+    train,
+)
 
 
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_budget_arguments(parser, epochs=60, steps_per_epoch=50, eval_every=30, rollouts=20, horizon=200)
-    parser.add_argument("--preset", default="mg", choices=("ph", "mh", "mg"), help="Table 10 column")
+    add_run_arguments(parser, preset="mg", table="Table 10")
     parser.add_argument("--paper-rates", action="store_true", help="keep Table 10's learning and target rates")
-    parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
-    parser.add_argument("--env", help="evaluation task (default: the dataset's)")
-    parser.add_argument("--episodes", type=int, default=100, help="episodes of the generated dataset")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--threads", type=int, default=min(2, torch.get_num_threads()), help="torch threads")
-    parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
     return parser.parse_args()
 
 
 def main() -> None:
     args = parse_args()
     dataset = args.dataset or cached_demonstrations("Lift", args.preset, args.episodes, seed=args.seed)
-    overrides = [
-        f"dataset={dataset}",
-        f"seed={args.seed}",
-        f"output_dir={args.out}",
-        f"train.num_threads={args.threads}",
-        f"eval.video={can_render_offscreen()}",
-        *budget_overrides(args),
-    ]
+    overrides = [*run_overrides(args, dataset), *budget_overrides(args), f"eval.video={can_render_offscreen()}"]
     if not args.paper_rates:
         overrides += ["algo.critic_lr=1e-3", "algo.action_sampler_lr=1e-3", "algo.actor_lr=1e-3", "algo.tau=5e-3"]
-    overrides += [f"env={args.env}"] if args.env else []
     result = train(apply_overrides(get_preset(f"bcq/low_dim/{args.preset}"), overrides))
     print(f"\nrun folder: {result.run_dir}")
     print(f"learning curves: {result.run_dir / 'learning_curves.png'}")

@@ -29,12 +29,14 @@ from pathlib import Path
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.trainers import (
     add_budget_arguments,
+    add_run_arguments,
     apply_overrides,
     budget_overrides,
     get_preset,
     load_policy,
     record_video,
     rollout_horizon,
+    run_overrides,
     train,
     write_video,
 )
@@ -44,15 +46,8 @@ from manipagents.trainers.offline import make_eval_env
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_budget_arguments(parser, epochs=15, steps_per_epoch=100, eval_every=5, rollouts=10)
-    parser.add_argument("--preset", default="mh", choices=("ph", "mh", "mg"), help="Table 13 column")
-    parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
-    parser.add_argument("--env", help="evaluation task (default: the dataset's)")
-    parser.add_argument("--episodes", type=int, default=60, help="episodes of the generated dataset")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
+    add_run_arguments(parser, preset="mh", table="Table 13", episodes=60)
     return parser.parse_args()
-
-
 
 
 def rollout_video(run: Path) -> Path | None:
@@ -75,13 +70,10 @@ def main() -> None:
     args = parse_args()
     dataset = args.dataset or cached_demonstrations("Lift", args.preset, args.episodes, seed=args.seed)
     overrides = [
-        f"dataset={dataset}",
-        f"seed={args.seed}",
-        f"output_dir={args.out}",
-        f"logging.backend={'tensorboard' if importlib.util.find_spec('tensorboard') else 'csv'}",
+        *run_overrides(args, dataset),
         *budget_overrides(args),
+        f"logging.backend={'tensorboard' if importlib.util.find_spec('tensorboard') else 'csv'}",
     ]
-    overrides += [f"env={args.env}"] if args.env else []
     config = apply_overrides(get_preset(f"iris/low_dim/{args.preset}"), overrides)
     result = train(config)
 

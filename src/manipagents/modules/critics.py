@@ -183,17 +183,20 @@ class QEnsemble(nn.Module):
         self._base.train(mode)
         return super().train(mode)
 
-    def _call(self, member: int, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        """Critic ``member`` on views of the current stacked entries (what ``to_module`` would set, without its bookkeeping)."""
-        for key, value in self.params.items(True, True):
-            slots, name = self._slots[key]
-            slots[name] = value[member]
+    def _call(self, entries: list[tuple[tuple[dict, str], torch.Tensor]], observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
+        """One critic with ``entries``, its ``((slot dict, name), value)`` pairs: what ``to_module`` would set, without its bookkeeping."""
+        for (slots, name), value in entries:
+            slots[name] = value
         return self._base(observation, action)
 
     def forward(self, observation: TensorDictBase, action: torch.Tensor, member: int | None = None) -> torch.Tensor:
+        items = [(self._slots[key], value) for key, value in self.params.items(True, True)]
         if member is not None:
-            return self._call(member, observation, action)
-        return torch.stack([self._call(i, observation, action) for i in range(self.num_critics)])
+            return self._call([(slot, value[member]) for slot, value in items], observation, action)
+        # one unbind per entry: its backward stacks the members' gradients in a single copy
+        members = zip(*(value.unbind(0) for _, value in items))
+        slots = [slot for slot, _ in items]
+        return torch.stack([self._call(list(zip(slots, values)), observation, action) for values in members])
 
 
 def make_qvalue_ensemble(

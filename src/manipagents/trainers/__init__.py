@@ -37,7 +37,7 @@ from manipagents.trainers.config import (
     register_algorithm_config,
     save_config,
 )
-from manipagents.trainers.budget import add_budget_arguments, budget_overrides
+from manipagents.trainers.arguments import add_budget_arguments, add_run_arguments, budget_overrides, run_overrides
 from manipagents.trainers.cores import configure_cores
 from manipagents.trainers.distributed import DistributedContext, init_distributed
 from manipagents.trainers.evaluation import RolloutPolicy, evaluate, record_video
@@ -94,6 +94,8 @@ __all__ = [
     "configure_cores",
     "add_budget_arguments",
     "budget_overrides",
+    "add_run_arguments",
+    "run_overrides",
     "data_spec",
     "evaluate",
     "get_preset",

@@ -1,15 +1,35 @@
-"""A training run's budget as command-line flags: the N, M, E and R of robomimic App. B.2.
+"""Command-line flags shared by training scripts: the data, seed and output of a run, and its budget.
 
-The paper trains N = 2000 epochs of M = 100 gradient steps and evaluates R = 50
-rollouts every E = 50 epochs; the examples default to CPU-sized values and expose the
-four numbers (and the rollout horizon) as the same flags.
+The budget is robomimic App. B.2's protocol: N = 2000 epochs of M = 100 gradient steps,
+R = 50 rollouts every E = 50 epochs; the examples default to CPU-sized values and expose
+the four numbers (and the rollout horizon) as the same flags.
 """
 
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
-__all__ = ["add_budget_arguments", "budget_overrides"]
+import torch
+
+__all__ = ["add_run_arguments", "run_overrides", "add_budget_arguments", "budget_overrides"]
+
+
+def add_run_arguments(parser: argparse.ArgumentParser, *, preset: str, table: str, episodes: int = 100) -> None:
+    """Add ``--preset --dataset --env --episodes --seed --threads --out`` (``preset``: the default column)."""
+    parser.add_argument("--preset", default=preset, choices=("ph", "mh", "mg"), help=f"{table} column")
+    parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
+    parser.add_argument("--env", help="evaluation task (default: the dataset's)")
+    parser.add_argument("--episodes", type=int, default=episodes, help="episodes of the generated dataset")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--threads", type=int, default=min(2, torch.get_num_threads()), help="torch threads")
+    parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
+
+
+def run_overrides(args: argparse.Namespace, dataset: Path) -> list[str]:
+    """The config overrides for the flags of :func:`add_run_arguments`, training on ``dataset``."""
+    overrides = [f"dataset={dataset}", f"seed={args.seed}", f"output_dir={args.out}", f"train.num_threads={args.threads}"]
+    return overrides + ([f"env={args.env}"] if args.env else [])
 
 
 def add_budget_arguments(
