@@ -15,7 +15,7 @@ robot went from 48% to 64%. This script reproduces the effect in simulation:
    ``--eval-p`` (p = 0 is the undisturbed task), on the same initial states.
 
     python examples/action_dropping.py                      # about 5 minutes per seed on 2 CPU cores
-    python examples/action_dropping.py --seeds 0,1,2 --rollouts 50 --eval-p 0,0.5,0.75
+    python examples/action_dropping.py --seeds 0,1,2 --rollouts 50 --eval-p 0,0.5,0.9
 
 It prints success rates (%) per policy and dropping probability, mean ± std over seeds.
 """
@@ -41,7 +41,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--finetune-steps", type=int, default=1000, help="gradient steps of the fine-tuning")
     parser.add_argument("--finetune-lr", type=float, default=1e-4, help="Adam learning rate of the fine-tuning")
     parser.add_argument("--train-p", type=float, default=0.5, help="dropping probability of the fine-tuning data")
-    parser.add_argument("--eval-p", default="0,0.5,0.75", help="comma-separated dropping probabilities to evaluate at")
+    parser.add_argument("--eval-p", default="0,0.5,0.75,0.9", help="comma-separated dropping probabilities to evaluate at")
     parser.add_argument("--rollouts", type=int, default=50, help="rollouts per policy and probability")
     parser.add_argument("--horizon", type=int, default=200, help="rollout length")
     parser.add_argument("--threads", type=int, default=min(2, torch.get_num_threads()), help="torch threads")

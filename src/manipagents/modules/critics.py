@@ -173,30 +173,35 @@ class QEnsemble(nn.Module):
         TensorDict.from_module(base).data.to("meta").to_module(base)
         # kept out of the module tree: it only provides the computation, never the values
         self.__dict__["_base"] = base
-        # where each stacked entry goes in the computation module: (its parameter or buffer dict, name)
+        # where each stacked entry goes in the computation module: (parameter or buffer dict, name, placeholder)
         self._slots = {}
         for key in self.params.keys(True, True):
             owner = base.get_submodule(".".join(key[:-1]))
-            self._slots[key] = (owner._parameters if key[-1] in owner._parameters else owner._buffers, key[-1])
+            slots = owner._parameters if key[-1] in owner._parameters else owner._buffers
+            self._slots[key] = (slots, key[-1], slots[key[-1]])
 
     def train(self, mode: bool = True) -> QEnsemble:
         self._base.train(mode)
         return super().train(mode)
 
-    def _call(self, entries: list[tuple[tuple[dict, str], torch.Tensor]], observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        """One critic with ``entries``, its ``((slot dict, name), value)`` pairs: what ``to_module`` would set, without its bookkeeping."""
-        for (slots, name), value in entries:
-            slots[name] = value
-        return self._base(observation, action)
-
     def forward(self, observation: TensorDictBase, action: torch.Tensor, member: int | None = None) -> torch.Tensor:
+        # Each critic runs the computation module on views of the current stacked entries:
+        # what ``params[i].to_module(base)`` does, without its per-call bookkeeping.
         items = [(self._slots[key], value) for key, value in self.params.items(True, True)]
-        if member is not None:
-            return self._call([(slot, value[member]) for slot, value in items], observation, action)
-        # one unbind per entry: its backward stacks the members' gradients in a single copy
-        members = zip(*(value.unbind(0) for _, value in items))
-        slots = [slot for slot, _ in items]
-        return torch.stack([self._call(list(zip(slots, values)), observation, action) for values in members])
+        if member is None:  # one unbind per entry: its backward stacks the members' gradients in one copy
+            members = list(zip(*(value.unbind(0) for _, value in items)))
+        else:
+            members = [tuple(value[member] for _, value in items)]
+        values = []
+        try:
+            for views in members:
+                for ((slots, name, _), _), view in zip(items, views):
+                    slots[name] = view
+                values.append(self._base(observation, action))
+        finally:  # the computation module never keeps the values
+            for (slots, name, placeholder), _ in items:
+                slots[name] = placeholder
+        return values[0] if member is not None else torch.stack(values)
 
 
 def make_qvalue_ensemble(

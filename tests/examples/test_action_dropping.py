@@ -1,0 +1,32 @@
+"""``examples/action_dropping.py`` on a tiny budget: two datasets, a fine-tuned policy, the table."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "action_dropping.py"
+
+
+@pytest.mark.slow
+def test_action_dropping_example_fine_tunes_and_tabulates(tmp_path):
+    env = {**os.environ, "MANIPAGENTS_CACHE": str(tmp_path / "cache")}
+    command = [
+        sys.executable, str(EXAMPLE), "--episodes", "4", "--steps", "100", "--finetune-steps", "50",
+        "--rollouts", "2", "--horizon", "20", "--eval-p", "0,0.5", "--threads", "1", "--out", str(tmp_path / "runs"),
+    ]
+    result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    for label in ("trained on clean data", "fine-tuned with dropping"):
+        assert re.search(rf"\| {label} \| \d+\.\d ± \d+\.\d \| \d+\.\d ± \d+\.\d \|", result.stdout), result.stdout
+    datasets = sorted(p.name for p in (tmp_path / "cache" / "demonstrations").iterdir())
+    assert datasets == ["Lift-ph-low_dim-4ep-seed0", "Lift-ph-low_dim-4ep-seed0-drop0.5"]
+    (tuned,) = (tmp_path / "runs" / "bc-dropping-s0").iterdir()
+    config = json.loads((tuned / "config.json").read_text())
+    assert config["train"]["init_weights"].endswith("best_valid.pt") and "bc-s0" in config["train"]["init_weights"]
