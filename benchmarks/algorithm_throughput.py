@@ -83,7 +83,14 @@ def sequence_batch(shapes: dict, b: int, t: int) -> TensorDict:
 
 
 def transition_batch(shapes: dict, b: int) -> TensorDict:
-    """Transitions ``[B]`` (no time dim), as the BCQ/CQL samplers give them."""
+    """Transitions ``[B]`` (no time dim), as the BCQ/CQL samplers give them.
+
+    BCQLoss and CQLLoss declare no ``in_keys``: they read their networks' observation
+    entries at ``s`` and under ``"next"``, ``"action"``, ``("next", "reward")`` and the
+    bootstrap flag (``("next", "done")`` as built without a dataset, ``("next",
+    "terminated")`` for datasets that store it); a missing one raises a ``KeyError``
+    naming it at the first step.
+    """
     return TensorDict(
         {
             **{k: torch.randn(b, *s) for k, s in shapes.items()},
@@ -95,25 +102,6 @@ def transition_batch(shapes: dict, b: int) -> TensorDict:
         },
         [b],
     )
-
-
-def _as_tuple(key: str | tuple[str, ...]) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)
-
-
-def check_transition_batch(loss: nn.Module, batch: TensorDict) -> None:
-    """Fail early if ``batch`` lacks an entry a transition loss reads.
-
-    BCQLoss and CQLLoss declare no ``in_keys``: they read their networks' observation
-    keys at ``s`` and ``s'`` and their ``tensor_keys`` (action, reward, terminated).
-    """
-    keys = loss.tensor_keys
-    obs = {_as_tuple(k) for m in loss.modules() if isinstance(getattr(m, "in_keys", None), list) for k in m.in_keys}
-    needed = {*obs, *(("next", *k) for k in obs), _as_tuple(keys.action)}
-    needed |= {("next", *_as_tuple(keys.reward)), ("next", *_as_tuple(keys.terminated))}
-    missing = needed - {_as_tuple(k) for k in batch.keys(True, True)}
-    if missing:
-        raise KeyError(f"the benchmark batch lacks {sorted(missing)}, which {type(loss).__name__} reads")
 
 
 def ours_step(algorithm: str, dataset: str, batch_size: int, seq_len: int, precision: str) -> Callable[[], object]:
@@ -133,7 +121,6 @@ def ours_step(algorithm: str, dataset: str, batch_size: int, seq_len: int, preci
         batch = sequence_batch(shapes, batch_size, seq_len)
     else:
         batch = transition_batch(shapes, batch_size)
-        check_transition_batch(parts.loss, batch)
     trainer = OfflineTrainer(config, parts, spec, train_buffer=None)
     parts.loss.train()
     return lambda: trainer.optimize(batch)
@@ -396,7 +383,9 @@ def bare_cql_step(batch_size: int) -> Callable[[], object]:
     critics = [_mlp([OBS_DIM + ACTION_DIM, *cfg.critic_dims, 1]) for _ in range(cfg.num_critics)]
     targets = [copy.deepcopy(c) for c in critics]
     log_alpha, log_alpha_prime = torch.zeros((), requires_grad=True), torch.zeros((), requires_grad=True)
-    optimizers = _adam([([actor], cfg.actor_lr), (critics, cfg.critic_lr), ([log_alpha], cfg.actor_lr), ([log_alpha_prime], cfg.critic_lr)])
+    optimizers = _adam(
+        [([actor], cfg.actor_lr), (critics, cfg.critic_lr), ([log_alpha], cfg.actor_lr), ([log_alpha_prime], cfg.critic_lr)]
+    )
     obs, next_obs = torch.randn(b, OBS_DIM), torch.randn(b, OBS_DIM)
     action = torch.rand(b, ACTION_DIM) * 2 - 1
     reward, not_done = torch.zeros(b, 1), torch.ones(b, 1)

@@ -145,10 +145,12 @@ class QEnsemble(nn.Module):
     ``params.to_module(ensemble)`` (e.g. for target or detached parameters) works as
     for any module.
 
-    Each member runs on its own slice of the stacked parameters, so its linear layers
-    are the fused ``addmm`` kernels of a plain module: under ``torch.vmap`` they became
-    a batched matmul plus a separate bias add, about 1.1-1.2x slower on CPU for BCQ's
-    10-sample target (2 critics of 300x400 on 100 x 10 state-action pairs).
+    Each member runs one shared computation module on views of its slice of the
+    stacked entries (what ``params[i].to_module(module)`` does, without that call's
+    bookkeeping), so its linear layers are the fused ``addmm`` kernels of a plain
+    module. Under ``torch.vmap`` they became a batched matmul plus a separate bias add:
+    on CPU the vmapped ensemble took about 1.2x as long for BCQ's 10-sample target
+    (2 critics of 300x400 on 100 x 10 state-action pairs).
 
     Args:
         critics: critics of identical architecture; each keeps its own initial values.
