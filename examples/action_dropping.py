@@ -9,8 +9,9 @@ robot went from 48% to 64%. This script reproduces the effect in simulation:
 2. fine-tune it on demonstrations collected while the operator's commands were dropped
    with probability ``--train-p`` (:func:`~manipagents.envs.collect.collect_dataset`'s
    ``action_dropping``: the dataset holds the commands, the states come from the
-   delayed execution);
-3. evaluate both (their lowest-validation-loss checkpoints) in envs with an
+   delayed execution) and, as the control, for as many steps on as many new
+   demonstrations without dropping;
+3. evaluate the three (their lowest-validation-loss checkpoints) in envs with an
    :class:`~manipagents.envs.transforms.ActionDropping` transform at each
    ``--eval-p`` (p = 0 is the undisturbed task), on the same initial states.
 
@@ -55,7 +56,7 @@ def fit(dataset: Path, steps: int, lr: float, seed: int, name: str, args: argpar
         f"dataset={dataset}", f"seed={seed}", f"name={name}-s{seed}", f"output_dir={args.out}",
         "algo.actor.head=deterministic", f"algo.lr={lr}", "train.batch_size=64",
         f"train.num_epochs={steps // 50}", "train.steps_per_epoch=50", f"train.num_threads={args.threads}",
-        "eval.every_epochs=0", "logging.progress=false", *extra,
+        "eval.every_epochs=0", f"eval.horizon={args.horizon}", "logging.progress=false", *extra,
     ])
     return train(config).run_dir / "checkpoints" / "best_valid.pt"
 
@@ -77,17 +78,21 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     eval_ps = [float(p) for p in args.eval_p.split(",")]
     clean = cached_demonstrations("Lift", "ph", args.episodes)
+    more_clean = cached_demonstrations("Lift", "ph", args.episodes, seed=1)  # other initial states
     dropped = cached_demonstrations("Lift", "ph", args.episodes, action_dropping=args.train_p)
-    scores: dict[str, dict[float, list[float]]] = {"trained on clean data": {}, "fine-tuned with dropping": {}}
+    labels = ("trained on clean data", "fine-tuned on clean data", "fine-tuned with dropping")
+    scores: dict[str, dict[float, list[float]]] = {label: {} for label in labels}
     for seed in (int(s) for s in args.seeds.split(",")):
-        base = fit(clean, args.steps, 1e-3, seed, "bc", args, f"eval.horizon={args.horizon}")
-        tuned = fit(dropped, args.finetune_steps, args.finetune_lr, seed, "bc-dropping", args,
-                    f"train.init_weights={base}", f"eval.horizon={args.horizon}")
-        for label, checkpoint in zip(scores, (base, tuned)):
+        base = fit(clean, args.steps, 1e-3, seed, "bc", args)
+        tuned = [
+            fit(data, args.finetune_steps, args.finetune_lr, seed, name, args, f"train.init_weights={base}")
+            for data, name in ((more_clean, "bc-clean"), (dropped, "bc-dropping"))
+        ]
+        for label, checkpoint in zip(labels, (base, *tuned)):
             for p in eval_ps:
                 rate = success_under_dropping(checkpoint, p, args)
                 scores[label].setdefault(p, []).append(100 * rate)
-                print(f"seed {seed}  {label:<26} p={p:<5g} success {100 * rate:5.1f}%", flush=True)
+                print(f"seed {seed}  {label:<25} p={p:<5g} success {100 * rate:5.1f}%", flush=True)
 
     header = "| policy | " + " | ".join(f"p = {p:g}" for p in eval_ps) + " |"
     print(f"\nsuccess rate (%) under action dropping at evaluation, {args.rollouts} rollouts, seeds {args.seeds}")

@@ -23,10 +23,10 @@ def test_action_dropping_example_fine_tunes_and_tabulates(tmp_path):
     ]
     result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
-    for label in ("trained on clean data", "fine-tuned with dropping"):
+    for label in ("trained on clean data", "fine-tuned on clean data", "fine-tuned with dropping"):
         assert re.search(rf"\| {label} \| \d+\.\d ± \d+\.\d \| \d+\.\d ± \d+\.\d \|", result.stdout), result.stdout
     datasets = sorted(p.name for p in (tmp_path / "cache" / "demonstrations").iterdir())
-    assert datasets == ["Lift-ph-low_dim-4ep-seed0", "Lift-ph-low_dim-4ep-seed0-drop0.5"]
+    assert datasets == ["Lift-ph-low_dim-4ep-seed0", "Lift-ph-low_dim-4ep-seed0-drop0.5", "Lift-ph-low_dim-4ep-seed1"]
     (tuned,) = (tmp_path / "runs" / "bc-dropping-s0").iterdir()
     config = json.loads((tuned / "config.json").read_text())
     assert config["train"]["init_weights"].endswith("best_valid.pt") and "bc-s0" in config["train"]["init_weights"]
