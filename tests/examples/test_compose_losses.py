@@ -30,7 +30,9 @@ def test_compose_losses_generates_a_dataset_trains_and_rolls_out(tmp_path):
     losses = re.search(r"step\s+4\s+loss_actor\s+(\S+)\s+loss_qvalue\s+(\S+)", result.stdout)
     assert losses is not None, result.stdout
     assert all(torch.isfinite(torch.tensor(float(value))) for value in losses.groups())
-    assert re.search(r"success rate (0|1)\.\d\d over 1 rollouts", result.stdout), result.stdout
+    rates = re.findall(r"^(BC-RNN actor alone|BC-RNN samples ranked by the BCQ critic \(N=4\)): success rate (0|1)\.\d\d over 1 rollouts",
+                       result.stdout, flags=re.M)
+    assert [name for name, _ in rates] == ["BC-RNN actor alone", "BC-RNN samples ranked by the BCQ critic (N=4)"], result.stdout
     (dataset,) = (tmp_path / "cache" / "demonstrations").iterdir()
     assert dataset.name == "Lift-ph-low_dim-6ep-seed0" and (dataset / "meta" / "info.json").is_file()
 
