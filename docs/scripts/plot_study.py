@@ -1,0 +1,65 @@
+"""Plot the study's learning curves: success rate against gradient steps, mean over seeds.
+
+    python docs/scripts/plot_study.py docs/results/offline_rl_lift.json --steps-per-epoch 50
+
+Reads the per-run results that ``examples/reproduce_study.py`` writes (a JSON list of
+runs with ``algorithm``, ``dataset``, ``seed`` and ``curve``: epoch -> success rate)
+and draws one panel per dataset, one line per algorithm (mean over seeds, the band
+between the lowest and highest seed) into ``docs/images/study-<file stem>.png``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+
+IMAGES = Path(__file__).resolve().parents[1] / "images"
+
+
+def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
+    """One panel per dataset, one line per algorithm."""
+    datasets = list(dict.fromkeys(run["dataset"] for run in runs))
+    figure, axes = plt.subplots(1, len(datasets), figsize=(3.6 * len(datasets), 3.0), squeeze=False, sharey=True)
+    for axis, dataset in zip(axes[0], datasets):
+        curves: dict[str, list[dict]] = defaultdict(list)
+        for run in runs:
+            if run["dataset"] == dataset:
+                curves[run["algorithm"]].append({int(epoch): rate for epoch, rate in run["curve"].items()})
+        for algorithm, seeds in curves.items():
+            epochs = sorted(set.intersection(*(set(seed) for seed in seeds)))
+            values = 100 * np.array([[seed[epoch] for epoch in epochs] for seed in seeds])
+            steps = np.array(epochs) * steps_per_epoch
+            axis.plot(steps, values.mean(0), marker="o", label=algorithm)
+            axis.fill_between(steps, values.min(0), values.max(0), alpha=0.15)
+        axis.set_title(dataset)
+        axis.set_xlabel("gradient steps")
+        axis.grid(alpha=0.3)
+    axes[0][0].set_ylabel("success rate (%)")
+    axes[0][-1].legend(fontsize=8)
+    figure.suptitle(title, fontsize=10)
+    figure.tight_layout()
+    return figure
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("results", type=Path, help="a reproduce_study.py results JSON")
+    parser.add_argument("--steps-per-epoch", type=int, default=50, help="M of the runs")
+    parser.add_argument("--title", default="success rate during training (mean over seeds, min-max band)")
+    args = parser.parse_args()
+    figure = plot(json.loads(args.results.read_text()), args.steps_per_epoch, args.title)
+    out = IMAGES / f"study-{args.results.stem}.png"
+    figure.savefig(out, dpi=110)
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
