@@ -27,6 +27,8 @@ IMAGES = Path(__file__).resolve().parents[1] / "images"
 def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
     """One panel per dataset, one line per algorithm."""
     datasets = list(dict.fromkeys(run["dataset"] for run in runs))
+    algorithms = list(dict.fromkeys(run["algorithm"] for run in runs))
+    colours = {algorithm: f"C{i}" for i, algorithm in enumerate(algorithms)}  # the same in every panel
     figure, axes = plt.subplots(1, len(datasets), figsize=(3.6 * len(datasets), 3.0), squeeze=False, sharey=True)
     for axis, dataset in zip(axes[0], datasets):
         curves: dict[str, list[dict]] = defaultdict(list)
@@ -37,13 +39,14 @@ def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
             epochs = sorted(set.intersection(*(set(seed) for seed in seeds)))
             values = 100 * np.array([[seed[epoch] for epoch in epochs] for seed in seeds])
             steps = np.array(epochs) * steps_per_epoch
-            axis.plot(steps, values.mean(0), marker="o", label=algorithm)
-            axis.fill_between(steps, values.min(0), values.max(0), alpha=0.15)
+            axis.plot(steps, values.mean(0), marker="o", color=colours[algorithm], label=algorithm)
+            axis.fill_between(steps, values.min(0), values.max(0), color=colours[algorithm], alpha=0.15)
         axis.set_title(dataset)
         axis.set_xlabel("gradient steps")
         axis.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate (%)")
-    axes[0][-1].legend(fontsize=8)
+    handles = [plt.Line2D([], [], color=colours[a], marker="o", label=a) for a in algorithms]
+    axes[0][-1].legend(handles=handles, fontsize=8)
     figure.suptitle(title, fontsize=10)
     figure.tight_layout()
     return figure
