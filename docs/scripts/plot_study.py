@@ -5,7 +5,8 @@
 Reads the per-run results that ``examples/reproduce_study.py`` writes (a JSON list of
 runs with ``algorithm``, ``dataset``, ``seed`` and ``curve``: epoch -> success rate)
 and draws one panel per dataset, one line per algorithm (mean over seeds, the band
-between the lowest and highest seed) into ``docs/images/study-<file stem>.png``.
+between the lowest and highest seed; bars with the seeds' range when every run has one
+evaluation) into ``docs/images/study-<file stem>.png``.
 """
 
 from __future__ import annotations
@@ -29,24 +30,34 @@ def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
     datasets = list(dict.fromkeys(run["dataset"] for run in runs))
     algorithms = list(dict.fromkeys(run["algorithm"] for run in runs))
     colours = {algorithm: f"C{i}" for i, algorithm in enumerate(algorithms)}  # the same in every panel
-    figure, axes = plt.subplots(1, len(datasets), figsize=(3.6 * len(datasets), 3.0), squeeze=False, sharey=True)
+    figure, axes = plt.subplots(1, len(datasets), figsize=(max(3.6 * len(datasets), 7.0), 3.0), squeeze=False, sharey=True)
     for axis, dataset in zip(axes[0], datasets):
         curves: dict[str, list[dict]] = defaultdict(list)
         for run in runs:
             if run["dataset"] == dataset:
                 curves[run["algorithm"]].append({int(epoch): rate for epoch, rate in run["curve"].items()})
-        for algorithm, seeds in curves.items():
+        single = all(len(seed) == 1 for seeds in curves.values() for seed in seeds)
+        for index, (algorithm, seeds) in enumerate(curves.items()):
             epochs = sorted(set.intersection(*(set(seed) for seed in seeds)))
             values = 100 * np.array([[seed[epoch] for epoch in epochs] for seed in seeds])
+            if single:  # one evaluation per run: bars with the seeds' range
+                mean = values.mean()
+                axis.bar(index, mean, color=colours[algorithm], yerr=[[mean - values.min()], [values.max() - mean]],
+                         capsize=4)
+                continue
             steps = np.array(epochs) * steps_per_epoch
             axis.plot(steps, values.mean(0), marker="o", color=colours[algorithm], label=algorithm)
             axis.fill_between(steps, values.min(0), values.max(0), color=colours[algorithm], alpha=0.15)
         axis.set_title(dataset)
-        axis.set_xlabel("gradient steps")
+        if single:
+            axis.set_xticks(range(len(curves)), list(curves), fontsize=8)
+        else:
+            axis.set_xlabel("gradient steps")
         axis.grid(alpha=0.3)
     axes[0][0].set_ylabel("success rate (%)")
-    handles = [plt.Line2D([], [], color=colours[a], marker="o", label=a) for a in algorithms]
-    axes[0][-1].legend(handles=handles, fontsize=8)
+    if not single:
+        handles = [plt.Line2D([], [], color=colours[a], marker="o", label=a) for a in algorithms]
+        axes[0][-1].legend(handles=handles, fontsize=8)
     figure.suptitle(title, fontsize=10)
     figure.tight_layout()
     return figure
