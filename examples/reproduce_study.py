@@ -26,6 +26,7 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from manipagents.envs.collect import cached_demonstrations
+from manipagents.trainers import add_budget_arguments, budget_overrides
 
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
 # the paper uses the PH hyperparameters for its Can-Paired dataset's proficient operator
@@ -63,10 +64,7 @@ def run_one(job: dict) -> dict:
         [
             f"dataset={job['path']}",
             f"seed={job['seed']}",
-            f"train.num_epochs={job['epochs']}",
-            f"train.steps_per_epoch={job['steps']}",
-            f"eval.every_epochs={job['eval_every']}",
-            f"eval.rollouts={job['rollouts']}",
+            *job["budget"],
             "train.num_threads=1",
             "logging.progress=false",
             f"output_dir={job['out'] / 'runs'}",
@@ -114,10 +112,7 @@ def main() -> None:
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per generated dataset")
     parser.add_argument("--obs-mode", default="low_dim", choices=("low_dim", "image"), help="preset family and data")
-    parser.add_argument("--epochs", type=int, default=20, help="N (paper: 2000)")
-    parser.add_argument("--steps-per-epoch", type=int, default=100, help="M (paper: 100)")
-    parser.add_argument("--eval-every", type=int, default=5, help="E (paper: 50)")
-    parser.add_argument("--rollouts", type=int, default=20, help="R (paper: 50)")
+    add_budget_arguments(parser, epochs=20, steps_per_epoch=100, eval_every=5, rollouts=20)
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
     parser.add_argument("--out", type=Path, default=Path("results"))
     parser.add_argument("overrides", nargs="*", help="key=value config overrides for every run, or algorithm:key=value for one algorithm's runs")
@@ -127,9 +122,8 @@ def main() -> None:
     args.out.mkdir(parents=True, exist_ok=True)
     paths = {name: dataset_path(name, args.episodes, args.obs_mode) for name in datasets}
     jobs = [
-        {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "epochs": args.epochs,
-         "steps": args.steps_per_epoch, "eval_every": args.eval_every, "rollouts": args.rollouts, "out": args.out, "obs_mode": args.obs_mode,
-         "overrides": args.overrides}
+        {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "budget": budget_overrides(args),
+         "eval_every": args.eval_every, "out": args.out, "obs_mode": args.obs_mode, "overrides": args.overrides}
         for d in datasets for a in algorithms for s in args.seeds.split(",")
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:

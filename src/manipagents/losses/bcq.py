@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
 from tensordict.utils import NestedKey
@@ -10,7 +9,6 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
 from manipagents.losses._utils import TransitionKeys
-
 from manipagents.modules.critics import PerturbationActor, PolicySampler, QEnsemble, bellman_target, evaluation_mode
 from manipagents.modules.vae import VAE
 

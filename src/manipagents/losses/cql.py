@@ -19,7 +19,6 @@ from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
 from manipagents.losses._utils import TransitionKeys
-
 from manipagents.modules.critics import QEnsemble, bellman_target, evaluation_mode
 from manipagents.modules.encoders import ObservationEncoder
 from manipagents.modules.heads import _mlp
