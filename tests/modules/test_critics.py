@@ -90,6 +90,24 @@ def test_qensemble_parameters_can_be_swapped():
     assert ensemble(obs, a).abs().sum() > 0
 
 
+def test_qensemble_evaluates_given_parameters_without_swapping():
+    critics = [QNetwork(SHAPES, 2, hidden_dims=(8,)) for _ in range(2)]
+    others = [QNetwork(SHAPES, 2, hidden_dims=(8,)) for _ in range(2)]
+    ensemble = QEnsemble(critics)
+    other_params = TensorDict.from_module(QEnsemble(others))
+    obs, a = obs_td(torch.randn(5, 3)), torch.randn(5, 4, 2)
+    values = ensemble(obs, a, params=other_params)
+    for j, critic in enumerate(others):
+        torch.testing.assert_close(values[j], critic(obs, a))
+    torch.testing.assert_close(ensemble(obs, a, member=1, params=other_params), others[1](obs, a))
+    torch.testing.assert_close(ensemble(obs, a)[0], critics[0](obs, a))  # its own values are untouched
+    # detached parameters: the value still reaches the action, never the ensemble's parameters
+    action = a.clone().requires_grad_()
+    ensemble(obs, action, member=0, params=TensorDict.from_module(ensemble).detach()).sum().backward()
+    assert action.grad.abs().sum() > 0
+    assert all(p.grad is None for p in ensemble.parameters())
+
+
 def test_perturbation_actor_known_value_and_clamp():
     actor = PerturbationActor(SHAPES, 2, hidden_dims=(), scale=0.05)
     with torch.no_grad():

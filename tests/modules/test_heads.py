@@ -52,3 +52,32 @@ def test_every_gmm_head_parameter_gets_a_gradient():
     (-GMM(loc, scale, logits).log_prob(torch.rand(32, 2) - 0.5).mean()).backward()
     for name, p in head.named_parameters():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
+
+
+@pytest.mark.parametrize("shape", [(6, 5), (4, 3, 5)])
+def test_mlp_relu_gradients_match_the_out_of_place_reference(shape):
+    from manipagents.modules.heads import _mlp
+
+    mlp = _mlp(5, 2, (8, 8))
+    reference = torch.nn.Sequential(*[torch.nn.ReLU() if isinstance(m, torch.nn.ReLU) else m for m in mlp])
+    x = torch.randn(*shape)
+    mlp(x).square().sum().backward()
+    grads = [p.grad.clone() for p in mlp.parameters()]
+    mlp.zero_grad()
+    reference(x).square().sum().backward()
+    for grad, p in zip(grads, reference.parameters()):
+        torch.testing.assert_close(grad, p.grad)
+
+
+def test_relu_in_place_only_where_autograd_does_not_rebase_a_view():
+    from manipagents.modules.heads import ReLU
+
+    relu, linear = ReLU(), torch.nn.Linear(5, 8)
+    with torch.no_grad():  # no graph: overwrites the linear output
+        out = linear(torch.randn(4, 3, 5))
+        assert relu(out).data_ptr() == out.data_ptr() and out.min() >= 0
+    flat = linear(torch.randn(6, 5))  # a graph tensor of its own: in place, ReLU backward
+    assert relu(flat).data_ptr() == flat.data_ptr() and type(flat.grad_fn).__name__ == "ReluBackward0"
+    view = linear(torch.randn(4, 3, 5))  # a view of the flattened product: out of place
+    activated = relu(view)
+    assert activated.data_ptr() != view.data_ptr() and type(activated.grad_fn).__name__ == "ReluBackward0"

@@ -159,8 +159,7 @@ class BCQLoss(LossModule):
             if self.has_actor:
                 with self.target_actor_network_params.to_module(self.actor_network):
                     candidates = self.actor_network(next_td, candidates)
-            with self.target_qvalue_network_params.to_module(self.qvalue_network):
-                values = self.qvalue_network(next_td, candidates)  # [N, *B, K, 1]
+            values = self.qvalue_network(next_td, candidates, params=self.target_qvalue_network_params)  # [N, *B, K, 1]
         lam = self.ensemble_weight
         mixed = lam * values.min(0).values + (1.0 - lam) * values.max(0).values
         reward = self._get(tensordict, ("next", self.tensor_keys.reward))
@@ -183,8 +182,8 @@ class BCQLoss(LossModule):
         with torch.no_grad(), evaluation_mode(self.action_sampler):
             sampled = self.action_sampler.sample(tensordict, 1).squeeze(-2)
         perturbed = self.actor_network(tensordict, sampled)
-        with self.qvalue_network_params.detach().to_module(self.qvalue_network):
-            return -self.qvalue_network(tensordict, perturbed, member=0).mean()
+        detached = self.qvalue_network_params.detach()
+        return -self.qvalue_network(tensordict, perturbed, member=0, params=detached).mean()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         loss_sampler, sampler_info = self.action_sampler_loss(tensordict)

@@ -311,16 +311,17 @@ class CQLLoss(LossModule):
         if self.training and self.num_updates < self.bc_start_steps:
             baseline = current.log_prob(action)
         else:
-            with self.qvalue_network_params.detach().to_module(self.qvalue_network):
-                baseline = self.qvalue_network(tensordict, sampled).min(0).values.squeeze(-1)
+            detached = self.qvalue_network_params.detach()
+            baseline = self.qvalue_network(tensordict, sampled, params=detached).min(0).values.squeeze(-1)
         loss_actor = (alpha * log_prob - baseline).mean()
         loss_alpha = -(self.log_alpha * (log_prob.detach() + target_entropy)).mean()
 
         # critics: TD regression towards the (deterministic) backup
         with torch.no_grad():
             next_action, next_log_prob = rsample_and_log_prob(following)
-            with self.target_qvalue_network_params.to_module(self.qvalue_network), evaluation_mode(self.qvalue_network):
-                next_value = self.qvalue_network(next_td, next_action).min(0).values
+            with evaluation_mode(self.qvalue_network):
+                next_value = self.qvalue_network(next_td, next_action, params=self.target_qvalue_network_params)
+            next_value = next_value.min(0).values
             if not self.deterministic_backup:
                 next_value = next_value - alpha * next_log_prob.unsqueeze(-1)
             target = bellman_target(

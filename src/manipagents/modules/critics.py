@@ -141,9 +141,11 @@ class QEnsemble(nn.Module):
     ``ensemble(observation, action)`` returns ``[N, *B, *S, 1]``;
     ``ensemble(observation, action, member=i)`` evaluates critic ``i`` alone
     (``[*B, *S, 1]``). The stacked parameters live in :attr:`params` (a
-    ``TensorDictParams`` of batch size ``[N]``); swapping them with
-    ``params.to_module(ensemble)`` (e.g. for target or detached parameters) works as
-    for any module.
+    ``TensorDictParams`` of batch size ``[N]``). Other values of them (a loss's target
+    or detached ``qvalue_network_params``) are evaluated with
+    ``ensemble(observation, action, params=td)``, ``td`` laid out as
+    ``TensorDict.from_module(ensemble)``; swapping them in with ``td.to_module(ensemble)``
+    works as for any module, at about 0.2 ms more per call.
 
     Each member runs one shared computation module on views of its slice of the
     stacked entries (what ``params[i].to_module(module)`` does, without that call's
@@ -186,10 +188,23 @@ class QEnsemble(nn.Module):
         self._base.train(mode)
         return super().train(mode)
 
-    def forward(self, observation: TensorDictBase, action: torch.Tensor, member: int | None = None) -> torch.Tensor:
-        # Each critic runs the computation module on views of the current stacked entries:
+    def forward(
+        self,
+        observation: TensorDictBase,
+        action: torch.Tensor,
+        member: int | None = None,
+        params: TensorDictBase | None = None,
+    ) -> torch.Tensor:
+        """Critic values ``[N, *B, *S, 1]`` (``[*B, *S, 1]`` for one ``member``).
+
+        ``params`` evaluates other values of the stacked entries: the
+        ``TensorDict.from_module(ensemble)`` layout a loss keeps (its target or detached
+        ``qvalue_network_params``), without swapping them into the module.
+        """
+        # Each critic runs the computation module on views of the stacked entries:
         # what ``params[i].to_module(base)`` does, without its per-call bookkeeping.
-        items = [(self._slots[key], value) for key, value in self.params.items(True, True)]
+        stacked = self.params if params is None else params.get("params")
+        items = [(self._slots[key], value) for key, value in stacked.items(True, True)]
         if member is None:  # one unbind per entry: its backward stacks the members' gradients in one copy
             members = list(zip(*(value.unbind(0) for _, value in items)))
         else:
