@@ -26,6 +26,7 @@ from manipagents.modules.policies import (
     is_recurrent,
     make_actor,
 )
+from manipagents.modules.lstm import LSTM
 from manipagents.modules.recurrent import RECURRENT_KINDS, RecurrentCore
 from manipagents.modules.spatial_softmax import SpatialSoftmax
 from manipagents.modules.vae import PRIORS, VAE
@@ -54,6 +55,7 @@ __all__ = [
     "HEADS",
     "IMAGE_CORES",
     "LOW_NOISE_STD",
+    "LSTM",
     "ObservationEncoder",
     "PRIORS",
     "PerturbationActor",

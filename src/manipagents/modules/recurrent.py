@@ -36,6 +36,8 @@ from torchrl.data import Unbounded
 from torchrl.envs.transforms import TensorDictPrimer
 from torchrl.modules import recurrent_mode
 
+from manipagents.modules.lstm import LSTM
+
 __all__ = ["RecurrentCore", "RECURRENT_KINDS"]
 
 RECURRENT_KINDS = ("lstm", "gru")
@@ -82,7 +84,7 @@ class RecurrentCore(TensorDictModuleBase):
     ) -> None:
         super().__init__()
         if kind == "lstm":
-            self.rnn = nn.LSTM(input_size, hidden_size, num_layers, batch_first=True)
+            self.rnn = LSTM(input_size, hidden_size, num_layers, batch_first=True)
             self.state_keys = [f"{state_key}_h", f"{state_key}_c"]
         elif kind == "gru":
             self.rnn = nn.GRU(input_size, hidden_size, num_layers, batch_first=True)

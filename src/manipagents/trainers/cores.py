@@ -13,7 +13,11 @@ compute, without touching their parameters or state-dict keys:
 * ``native_cpu_rnn=True``: in float32 on CPU, the recurrent cores use PyTorch's native
   LSTM/GRU kernels instead of oneDNN's, which measured about 9% faster for robomimic's
   2x400 LSTM on windows of 10 (``benchmarks/train_throughput.py``). Both are float32;
-  results agree to float rounding.
+  results agree to float rounding. The LSTM of a
+  :class:`~manipagents.modules.RecurrentCore` is a :class:`~manipagents.modules.LSTM`,
+  whose training passes on CPU bypass both with a layer kernel of its own (about 7%
+  faster again); its gradient-free passes (rollouts, validation) are the ones this
+  switch applies to.
 """
 
 from __future__ import annotations
