@@ -75,3 +75,11 @@ def test_float32_trains_like_torch():
         losses.append(trace)
     assert losses[0][-1] < 0.5 * losses[0][0]
     torch.testing.assert_close(torch.tensor(losses[0]), torch.tensor(losses[1]), rtol=1e-4, atol=1e-5)
+
+
+def test_wrong_state_shape_raises_like_torch():
+    ours, _ = pair()
+    x = torch.randn(4, 3, 3, dtype=torch.double)
+    wrong = torch.zeros(2, 5, 5, dtype=torch.double)  # batch 5, input batch 4
+    with pytest.raises(RuntimeError, match="Expected hidden"):
+        ours(x, (wrong, wrong))

@@ -123,6 +123,8 @@ class LSTM(nn.LSTM):
         if hx is None:
             zeros = x.new_zeros(self.num_layers, batch, self.hidden_size)
             hx = (zeros, zeros)
+        else:
+            self.check_forward_args(input, hx, None)  # nn.LSTM's shape checks and messages
         h_n, c_n = [], []
         for layer in range(self.num_layers):
             weights = [getattr(self, f"{name}_l{layer}") for name in ("weight_ih", "weight_hh", "bias_ih", "bias_hh")]
