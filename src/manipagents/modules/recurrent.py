@@ -18,9 +18,11 @@ It is not TorchRL's module itself because, in recurrent mode, ``LSTMModule`` als
 materialises a ``[B, T, num_layers, hidden]`` next-state entry per state (zeros but
 for the last step) and routes through extra copies; on CPU that made a 2x400 LSTM
 forward+backward on ``[100, 10]`` windows about 30% slower than the bare
-``nn.LSTM`` it wraps. Here a window without inner resets is one ``nn.LSTM`` call, and
+``nn.LSTM`` it wraps. Here a window without inner resets is one LSTM call, and
 recurrent mode writes only the per-step output (no next-state entries, which
-TorchRL documents as not to be trusted in that mode anyway).
+TorchRL documents as not to be trusted in that mode anyway). The LSTM is a
+:class:`~manipagents.modules.LSTM`: ``nn.LSTM`` with a faster layer kernel for CPU
+training passes.
 """
 
 from __future__ import annotations
