@@ -71,15 +71,30 @@ def test_shallow_conv_follows_zhu_appendix_a():
     assert core.project[0].in_features == 32 * 9 * 9 and core(torch.rand(2, 3, 84, 84)).shape == (2, 128)
 
 
-@pytest.mark.parametrize("core", ["resnet18", "shallow_conv"])
-def test_every_visual_core_parameter_gets_a_gradient(core):
+def test_the_pooling_can_be_chosen_independently_of_the_trunk():
+    keypoints = VisualCore((3, 84, 84), core="shallow_conv", pool="spatial_softmax", num_keypoints=16, feature_dim=8)
+    assert keypoints.pool.num_keypoints == 16 and keypoints.project.in_features == 32
+    # the keypoints are expected image coordinates in [-1, 1] (x, y per keypoint)
+    points = keypoints.pool(keypoints.trunk(torch.rand(2, 3, 84, 84))).flatten(1)
+    assert points.shape == (2, 32) and points.abs().max() <= 1
+    flat = VisualCore((3, 76, 76), core="resnet18", pool="flatten", feature_dim=8)
+    assert flat.pool is None and flat.project[0].in_features == 512 * 3 * 3
+    with pytest.raises(ValueError, match="unknown image pool"):
+        VisualCore((3, 76, 76), pool="mean")
+
+
+@pytest.mark.parametrize(("core", "pool"), [("resnet18", None), ("shallow_conv", None), ("shallow_conv", "spatial_softmax")])
+def test_every_visual_core_parameter_gets_a_gradient(core, pool):
     encoder = ObservationEncoder(
-        {EEF: (3,), AGENT: (64, 64, 3), WRIST: (64, 64, 3)}, image_core=core, learnable_temperature=True
+        {EEF: (3,), AGENT: (64, 64, 3), WRIST: (64, 64, 3)},
+        image_core=core,
+        image_pool=pool,
+        learnable_temperature=True,
     )
     out = encoder(torch.randn(4, 3), torch.rand(4, 64, 64, 3), torch.rand(4, 64, 64, 3))
     (out[:, 3:] ** 2).sum().backward()
     params = dict(encoder.named_parameters())
-    assert any("log_temperature" in n for n in params) == (core == "resnet18")
+    assert any("log_temperature" in n for n in params) == (core == "resnet18" or pool == "spatial_softmax")
     for name, p in params.items():
         assert p.grad is not None and p.grad.abs().sum() > 0, name
 

@@ -27,6 +27,7 @@ from manipagents.modules.spatial_softmax import SpatialSoftmax
 __all__ = ["ObservationEncoder", "ResNet18Conv", "ShallowConv", "VisualCore", "IMAGE_CORES"]
 
 IMAGE_CORES = ("resnet18", "shallow_conv")
+IMAGE_POOLS = ("spatial_softmax", "flatten")
 
 
 class ResNet18Conv(nn.Sequential):
@@ -60,7 +61,9 @@ class VisualCore(nn.Module):
 
     ``core="resnet18"``: ResNet-18 trunk → SpatialSoftmax(``num_keypoints``) → flatten
     (``2K`` values) → Linear(``feature_dim``). ``core="shallow_conv"``: Zhu et al.'s two
-    convolutions → flatten → Linear(``feature_dim``) → tanh.
+    convolutions → flatten → Linear(``feature_dim``) → tanh. ``pool`` overrides the
+    core's own pooling: ``"spatial_softmax"`` (keypoints → Linear) or ``"flatten"``
+    (flatten → Linear → tanh).
     """
 
     def __init__(
@@ -71,9 +74,13 @@ class VisualCore(nn.Module):
         feature_dim: int = 64,
         num_keypoints: int = 32,
         learnable_temperature: bool = False,
+        pool: str | None = None,
     ) -> None:
         super().__init__()
         channels, height, width = image_shape
+        pool = pool or ("spatial_softmax" if core == "resnet18" else "flatten")
+        if pool not in IMAGE_POOLS:
+            raise ValueError(f"unknown image pool {pool!r}: expected one of {IMAGE_POOLS}")
         if core == "resnet18":
             self.trunk = ResNet18Conv(channels)
         elif core == "shallow_conv":
@@ -82,7 +89,7 @@ class VisualCore(nn.Module):
             raise ValueError(f"unknown image_core {core!r}: expected one of {IMAGE_CORES}")
         with torch.no_grad():
             _, trunk_channels, trunk_h, trunk_w = self.trunk(torch.zeros(1, channels, height, width)).shape
-        if core == "resnet18":
+        if pool == "spatial_softmax":
             self.pool = SpatialSoftmax(
                 trunk_channels,
                 trunk_h,
@@ -128,6 +135,8 @@ class ObservationEncoder(nn.Module):
         learnable_temperature: learn the SpatialSoftmax temperature.
         crop_size: crop images to this size (76 for 84x84 images); ``None`` to feed
             them whole.
+        image_pool: ``"spatial_softmax"`` or ``"flatten"`` instead of the core's own
+            (ResNet-18: spatial softmax; shallow convolutions: flatten).
 
     Examples:
         >>> import torch
@@ -148,6 +157,7 @@ class ObservationEncoder(nn.Module):
         num_keypoints: int = 32,
         learnable_temperature: bool = False,
         crop_size: int | None = None,
+        image_pool: str | None = None,
     ) -> None:
         super().__init__()
         if not obs_shapes:
@@ -172,6 +182,7 @@ class ObservationEncoder(nn.Module):
                     feature_dim=image_feature_dim,
                     num_keypoints=num_keypoints,
                     learnable_temperature=learnable_temperature,
+                    pool=image_pool,
                 )
             )
         low_dim = sum(int(torch.Size(shapes[k]).numel()) for k in self.low_dim_keys)

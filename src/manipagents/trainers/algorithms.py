@@ -178,6 +178,7 @@ def encoder_kwargs(config: TrainConfig) -> dict[str, Any]:
         "num_keypoints": obs.num_keypoints,
         "learnable_temperature": obs.learnable_temperature,
         "crop_size": obs.crop_size,
+        "image_pool": obs.image_pool,
     }
 
 

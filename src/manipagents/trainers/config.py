@@ -70,6 +70,8 @@ class ObservationConfig:
         normalize_actions: map actions from their dataset range to ``[-1, 1]`` (and
             back at rollout); off by default since the datasets store ``[-1, 1]`` actions.
         image_core: ``"resnet18"`` (+ SpatialSoftmax + linear) or ``"shallow_conv"``.
+        image_pool: ``"spatial_softmax"`` or ``"flatten"``; None for the core's own
+            (ResNet-18: spatial softmax, shallow convolutions: flatten).
         image_feature_dim: output size of each image encoder.
         num_keypoints: SpatialSoftmax keypoints per image.
         learnable_temperature: learn the SpatialSoftmax temperature.
@@ -80,6 +82,7 @@ class ObservationConfig:
     normalize: bool = False
     normalize_actions: bool = False
     image_core: Literal["resnet18", "shallow_conv"] = "resnet18"
+    image_pool: Literal["spatial_softmax", "flatten"] | None = None
     image_feature_dim: int = 64
     num_keypoints: int = 32
     learnable_temperature: bool = False
