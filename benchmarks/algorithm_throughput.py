@@ -15,7 +15,8 @@ backward passes, every optimiser's step and the target updates —
   16 as in the tables; BCQ/CQL: every field read from our preset);
 * bare: the same layers as plain ``nn.Sequential`` / ``nn.LSTM`` modules with fused Adam
   and the same forward/backward passes: the eager-PyTorch cost of the arithmetic,
-  without any library around it. HBC/IRIS: 2x400 LSTM + linear head, the planner's
+  without any library around it (ours passes it where its LSTM layer kernel saves
+  more than its bookkeeping costs). HBC/IRIS: 2x400 LSTM + linear head, the planner's
   three 1024x1024 MLPs, for IRIS the BCQ VAE and two 300x400 critics with a 10-sample
   target, squared-error stand-ins for the losses. BCQ: VAE (encoder and decoder
   300x400, latent 14, closed-form KL), two 300x400 critics regressed on a 10-sample

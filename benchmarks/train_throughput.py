@@ -1,4 +1,4 @@
-"""Training throughput: gradient steps/s of our trainer step vs robomimic 0.3.0 vs the bare limit.
+"""Training throughput: gradient steps/s of our trainer step vs robomimic 0.3.0 vs a bare PyTorch step.
 
 Two models of the robomimic paper on low-dim Lift-shaped data (19-D observation in
 robomimic's four keys, 7-D actions), batch 100:
@@ -17,13 +17,15 @@ For each model, in alternating rounds on the same torch and thread count:
   bfloat16 autocast, head, loss and optimiser in float32);
 * robomimic: ``algo.train_on_batch(algo.process_batch_for_training(batch))`` on a
   preallocated batch (robomimic's data loading is not timed);
-* bare: plain ``nn.LSTM`` / ``nn.Sequential`` + linear GMM head + closed-form GMM NLL
-  + fused Adam on a preallocated batch, with the LSTM kernels ours uses — the eager
-  limit of these networks.
+* bare: plain ``nn.LSTM`` (PyTorch's native CPU kernels) / ``nn.Sequential`` + linear
+  GMM head + closed-form GMM NLL + fused Adam on a preallocated batch — these networks
+  in eager PyTorch with nothing around them. Ours can be faster: its LSTM is
+  :class:`manipagents.modules.LSTM`, whose CPU training passes run a layer kernel of
+  their own.
 
-The data-loading share is ``buffer.sample()`` time over our step time; the total
-overhead share (data + TensorDict + loss-module bookkeeping) is
-``1 - bare / ours``. Medians over rounds are printed (wall clock, and process CPU time
+The data-loading share is ``buffer.sample()`` time over our step time; ``1 - bare /
+ours`` is data plus TensorDict and loss-module bookkeeping, less what our LSTM kernel
+saves over ``nn.LSTM``. Medians over rounds are printed (wall clock, and process CPU time
 which is less sensitive to other load on the machine).
 
 Run: ``python benchmarks/train_throughput.py [--threads 2] [--rounds 5] [--device cpu]``
@@ -228,7 +230,7 @@ def main() -> None:
         have_robomimic = True
     except ImportError:
         have_robomimic = False
-        print("robomimic is not installed: comparing with the bare limit only")
+        print("robomimic is not installed: comparing with the bare step only")
 
     print(f"torch {torch.__version__}, {args.threads} threads, device {device}, {source.num_frames} frames")
     results, lines = {}, []
