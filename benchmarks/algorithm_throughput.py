@@ -242,21 +242,15 @@ def robomimic_step(algorithm: str, dataset: str, batch_size: int, seq_len: int) 
 # --------------------------------------------------------------------------- bare PyTorch
 
 
-class _ReLU(nn.Module):
-    """In place unless that would make autograd re-base a view (as ours: it saves an allocation per layer)."""
-
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
-        if not x.requires_grad or (x.grad_fn is not None and not x._is_view()):
-            return torch.relu_(x)
-        return torch.relu(x)
-
-
 def _mlp(sizes: list[int]) -> nn.Sequential:
+    # ours' ReLU (in place where autograd allows it), so both sides allocate alike
+    from manipagents.modules.heads import ReLU
+
     layers: list[nn.Module] = []
     for i, (a, b) in enumerate(pairwise(sizes)):
         layers.append(nn.Linear(a, b))
         if i < len(sizes) - 2:
-            layers.append(_ReLU())
+            layers.append(ReLU())
     return nn.Sequential(*layers)
 
 

@@ -41,6 +41,22 @@ def test_outputs_states_and_gradients_match_torch(steps, batch_first):
     assert all(g.abs().sum() > 0 for g in ours_grads)
 
 
+@pytest.mark.parametrize("reads", ["output", "final_states"])
+def test_gradients_match_torch_when_the_loss_reads_only_some_outputs(reads):
+    torch.manual_seed(1)
+    ours, reference = pair()
+    x = torch.randn(4, 6, 3, dtype=torch.double)
+    h0 = torch.randn(2, 4, 5, dtype=torch.double, requires_grad=True)
+    c0 = torch.randn(2, 4, 5, dtype=torch.double, requires_grad=True)
+    grads = []
+    for module in (ours, reference):
+        out, (h, c) = module(x, (h0, c0))
+        loss = out.sin().sum() if reads == "output" else (h.cos().sum() + c.square().sum())
+        grads.append(torch.autograd.grad(loss, [h0, c0, *module.parameters()]))
+    for a, b in zip(*grads):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
 def test_uses_the_layer_kernel_only_for_cpu_training_passes():
     ours, _ = pair()
     x = torch.randn(2, 3, 3, dtype=torch.double)

@@ -52,6 +52,7 @@ class _LSTMLayer(torch.autograd.Function):
             torch.mul(f, cs[t], out=cs[t + 1]).addcmul_(i, cell)
             torch.mul(o, torch.tanh(cs[t + 1], out=tanh_cs[t]), out=hs[t + 1])
         ctx.save_for_backward(x, w_ih, w_hh, gates, hs, cs, tanh_cs)
+        ctx.set_materialize_grads(False)  # unused outputs (often h_T, c_T) give None, not zeros
         return hs[1:], hs[steps].clone(), cs[steps].clone()
 
     @staticmethod
