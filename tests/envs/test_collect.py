@@ -8,12 +8,15 @@ import pyarrow.parquet as pq
 import pytest
 
 from manipagents.envs import TASKS
+from manipagents.envs import collect as collect_module
 from manipagents.envs.collect import (
     _frames,
     _rollout,
     add_collect_arguments,
+    cached_demonstrations,
     collect_dataset,
     plan_episodes,
+    recipe_version,
     run_collect,
 )
 
@@ -78,7 +81,26 @@ def test_episode_info_and_meta(lift_ph):
         "name": "Lift",
         "kwargs": {"obs_mode": "low_dim", "image_size": 84, "reward": "sparse", "horizon": 400},
     }
+    assert side["meta"]["recipe_version"] == recipe_version("ph") == 1
     assert sorted(side["splits"]["train"] + side["splits"]["valid"]) == [0, 1, 2]
+
+
+def test_cached_dataset_is_collected_again_when_its_recipe_changes(tmp_path, monkeypatch):
+    monkeypatch.setenv("MANIPAGENTS_CACHE", str(tmp_path))
+    calls = []
+    original = collect_module.collect_dataset
+
+    def counting(*args, **kwargs):
+        calls.append(args)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(collect_module, "collect_dataset", counting)
+    path = cached_demonstrations("Lift", "mg", 2, workers=1)
+    assert cached_demonstrations("Lift", "mg", 2, workers=1) == path and len(calls) == 1  # reused
+    assert _sidecar(path)["meta"]["recipe_version"] == recipe_version("mg")
+    monkeypatch.setitem(collect_module.RECIPE_VERSIONS, "mg", recipe_version("mg") + 1)
+    assert cached_demonstrations("Lift", "mg", 2, workers=1) == path and len(calls) == 2  # stale: collected again
+    assert _sidecar(path)["meta"]["recipe_version"] == recipe_version("mg")
 
 
 def test_action_dropping_executes_the_last_executed_action_instead_of_a_dropped_command(tmp_path):

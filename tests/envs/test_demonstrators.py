@@ -99,6 +99,27 @@ def test_machine_generated_competence_is_graded():
     assert np.mean([r["ever"] for r in low]) <= 0.34 < np.mean([r["ever"] for r in high])
 
 
+def test_machine_generated_policies_are_noisy_in_every_action_dimension():
+    def rotation_spread(profile):
+        env = TASKS["Lift"]()
+        obs, _ = env.reset(seed=3)
+        operator = make_demonstrator("Lift", profile, seed=4)
+        operator.reset(obs)
+        rotations = []
+        for _ in range(60):
+            action = operator.act(obs)
+            rotations.append(action[3:6])
+            obs, *_ = env.step(action)
+        return np.std(rotations, axis=0)
+
+    # a human-like operator holds the hand level (it only turns it about z, towards the
+    # object); a stochastic RL policy explores every rotation (std of the correlated noise
+    # 0.05 + 0.25 (1 - c) action units at competence c)
+    assert (rotation_spread("ph")[:2] < 0.02).all()
+    spread = rotation_spread(mg_profile(0.5))
+    assert (spread > 0.08).all() and (spread < 0.4).all()
+
+
 def test_unknown_profile_is_explained():
     with pytest.raises(ValueError, match="recipes"):
         make_demonstrator("Lift", "mh")

@@ -90,3 +90,13 @@ def test_sampler_kinds_follow_the_algorithm():
     assert (kinds["bc_rnn"].sample_kind, kinds["bc_rnn"].sampler_kwargs) == ("sequence", {"seq_len": 10})
     assert kinds["bcq"].sample_kind == kinds["cql"].sample_kind == "transition"
     assert kinds["bc_rnn"].env_transforms and not kinds["bc"].env_transforms
+
+
+@pytest.mark.parametrize("rollout_perturbation", [True, False])
+def test_bcq_rollout_policy_perturbs_its_candidates_only_when_asked(rollout_perturbation):
+    source = SyntheticSource()
+    cfg = apply_overrides(get_preset("bcq/low_dim/ph"), [*TINY["bcq"], f"algo.rollout_perturbation={rollout_perturbation}"])
+    parts = build_algorithm(cfg, data_spec(source, observation_keys(cfg, source)), source)
+    assert parts.loss.has_actor and any(group.name == "actor" for group in parts.optimizers)  # trained either way
+    assert (parts.policy.perturbation is parts.loss.actor_network) == rollout_perturbation
+    assert (parts.policy.perturbation is None) != rollout_perturbation

@@ -46,9 +46,12 @@ from manipagents.envs.demonstrators import make_demonstrator, mg_profile
 from manipagents.envs.demonstrators.profiles import PROFILES, QUALITIES
 from manipagents.envs.registry import TASKS, default_horizon, resolve_task
 
-__all__ = ["collect_dataset", "cached_demonstrations", "add_collect_arguments", "run_collect", "plan_episodes", "EpisodeSpec", "RECIPES"]
+__all__ = ["collect_dataset", "cached_demonstrations", "recipe_version", "RECIPE_VERSIONS", "add_collect_arguments", "run_collect", "plan_episodes", "EpisodeSpec", "RECIPES"]
 
 RECIPES = ("ph", "better", "okay", "worse", "mh", "paired", "mg")
+# Bumped when a recipe's data changes; cached datasets of an older version are collected again.
+# mg 2: the operators' rotation commands are noisy too.
+RECIPE_VERSIONS = {"mg": 2}
 MG_LENGTH = 150
 MG_CHECKPOINTS = {"Lift": 5, "PickPlaceCan": 13}
 MG_TOP_COMPETENCE = 0.75
@@ -355,6 +358,7 @@ def collect_dataset(
                                "horizon": horizon},
                 },
                 "profile": profile,
+                "recipe_version": recipe_version(profile),
                 "seed": seed,
                 "action_dropping": action_dropping,
             }
@@ -394,6 +398,23 @@ def run_collect(args: argparse.Namespace) -> int:
     return 0
 
 
+def recipe_version(recipe: str) -> int:
+    """The version of ``recipe``'s generator (recorded in the datasets it writes)."""
+    return RECIPE_VERSIONS.get(recipe, 1)
+
+
+def _collected_version(path: Path) -> int | None:
+    """The recipe version of the dataset at ``path`` (None when there is no complete dataset)."""
+    import json
+
+    from manipagents.data.sidecar import SIDECAR_PATH
+
+    if not (path / "meta" / "info.json").is_file() or not (path / SIDECAR_PATH).is_file():
+        return None
+    meta = json.loads((path / SIDECAR_PATH).read_text()).get("meta", {})
+    return int(meta.get("recipe_version", 1))
+
+
 def cached_demonstrations(
     task: str,
     profile: str,
@@ -408,14 +429,15 @@ def cached_demonstrations(
 
     It lives under ``<cache dir>/demonstrations/<task>-<profile>-<obs_mode>-<episodes>ep-seed<seed>``
     (plus ``-drop<p>`` with action dropping; the cache dir of
-    :func:`manipagents.data.cache.resolve_cache_dir`) and later calls reuse it.
+    :func:`manipagents.data.cache.resolve_cache_dir`) and later calls reuse it, unless it
+    was written by an older version of the recipe (:data:`RECIPE_VERSIONS`).
     """
     from manipagents.data.cache import resolve_cache_dir
 
     name = f"{resolve_task(task)}-{profile}-{obs_mode}-{episodes}ep-seed{seed}"
     name += f"-drop{action_dropping:g}" if action_dropping else ""
     path = resolve_cache_dir(None) / "demonstrations" / name
-    if not (path / "meta" / "info.json").is_file():
+    if _collected_version(path) != recipe_version(profile):
         collect_dataset(
             task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True,
             action_dropping=action_dropping,

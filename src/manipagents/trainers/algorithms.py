@@ -338,7 +338,9 @@ def build_bcq(config: TrainConfig, spec: DataSpec, source: Any = None) -> Algori
     return AlgorithmParts(
         loss=loss,
         optimizers=optimizers,
-        policy=ArgmaxQPolicy(sampler, critic, actor, num_samples=algo.num_eval_action_samples),
+        policy=ArgmaxQPolicy(
+            sampler, critic, actor if algo.rollout_perturbation else None, num_samples=algo.num_eval_action_samples
+        ),
         sample_kind="transition",
         sample_keys=keys,
         sampler_kwargs={"n_step": algo.n_step, "gamma": algo.gamma},

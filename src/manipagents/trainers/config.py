@@ -264,6 +264,9 @@ class BCQConfig:
         critic_dims: critic MLP hidden sizes.
         num_critics: critics in the ensemble.
         perturbation: use the perturbation actor ("Perturb Actor").
+        rollout_perturbation: with the actor, also perturb the rollout policy's candidates
+            (robomimic); false keeps the actor in the training target only, and the rollout
+            policy ranks the sampler's own proposals.
         actor_dims: perturbation-actor MLP hidden sizes.
         perturbation_scale: bound of the perturbation (0.05).
         action_sampler: ``"vae"`` or ``"gmm"`` (Table 19's GMM sampler, a BC-GMM actor).
@@ -287,6 +290,7 @@ class BCQConfig:
     critic_dims: tuple[int, ...] = (300, 400)
     num_critics: int = 2
     perturbation: bool = False
+    rollout_perturbation: bool = True
     actor_dims: tuple[int, ...] = (300, 400)
     perturbation_scale: float = 0.05
     action_sampler: Literal["vae", "gmm"] = "vae"

@@ -58,6 +58,7 @@ class ScriptedOperator:
         self.failures = 0
         self.attempts = 0
         self._noise = np.zeros(3)
+        self._rotation_noise = np.zeros(3)
         self._gripper = -1.0
         self._yaw = yaw_of(xyzw_to_wxyz(obs["robot0_eef_quat"]))
         self._start_attempt(obs)
@@ -216,5 +217,9 @@ class ScriptedOperator:
         if norm > _MAX_ROT_STEP:
             rot *= _MAX_ROT_STEP / norm
         action[3:6] = rot / ROT_SCALE
+        if p.rotation_noise > 0:
+            fresh = self.rng.normal(0.0, p.rotation_noise, 3)
+            self._rotation_noise = p.noise_corr * self._rotation_noise + np.sqrt(1.0 - p.noise_corr**2) * fresh
+            action[3:6] += self._rotation_noise
         action[6] = gripper
         return np.clip(action, -1.0, 1.0).astype(np.float32)

@@ -30,6 +30,9 @@ class OperatorProfile:
         noise: standard deviation of the temporally correlated motion noise, as a fraction
             of ``speed`` (scaled down near the target: fine positioning is steadier).
         noise_corr: correlation of that noise between consecutive steps (0 = white).
+        rotation_noise: standard deviation of the noise added to the rotation commands, in
+            action units (0.5 rad per unit), with the same correlation. A stochastic RL policy
+            explores every action dimension; a human operator holds the hand's orientation.
         aim_error: standard deviation of the per-attempt grasp aiming error.
         early_close: probability that an attempt closes the gripper too early, above the
             object (a missed grasp, followed by a retry).
@@ -51,6 +54,7 @@ class OperatorProfile:
     gain: float = 0.4
     noise: float = 0.0
     noise_corr: float = 0.8
+    rotation_noise: float = 0.0
     aim_error: float = 0.001
     early_close: float = 0.0
     hesitation: float = 0.0
@@ -117,7 +121,8 @@ def mg_profile(competence: float) -> OperatorProfile:
     robomimic's MG data are rollouts of SAC checkpoints of increasing quality, most of
     them failing (App. B.1). Low competence means fast, jerky, badly aimed motion that
     mostly misses (dense coverage of the workspace around the object); competence 1 is a
-    fast, mildly noisy scripted policy. The policy never gives up.
+    fast, mildly noisy scripted policy. The policy never gives up. Like a stochastic RL
+    policy it is noisy in every action dimension, orientation included.
     """
     if not 0.0 <= competence <= 1.0:
         raise ValueError(f"competence must be in [0, 1], got {competence}")
@@ -128,6 +133,7 @@ def mg_profile(competence: float) -> OperatorProfile:
         gain=0.5,
         noise=0.15 + 0.8 * (1.0 - c),
         noise_corr=0.5,
+        rotation_noise=0.05 + 0.25 * (1.0 - c),
         aim_error=0.002 + 0.05 * (1.0 - c),
         early_close=0.1 + 0.8 * (1.0 - c),
         settle=3,
