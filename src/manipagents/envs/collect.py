@@ -11,13 +11,15 @@ Dataset recipes (robomimic App. B.1):
   (robomimic's Can-Paired, Sec. 4.2).
 * ``mg``: machine-generated-like rollouts of fixed length 150 from policies of graded
   competence (robomimic trained 5 SAC checkpoints for Lift and 13 for Can), mostly
-  failures; episodes do not stop at success.
+  failures, noisy in every action dimension like a stochastic RL policy; episodes do not
+  stop at success.
 
 Human-like recipes keep successful demonstrations only, as robomimic's human datasets
 do: a failed rollout is redone from a new initial state (``info["attempt"]`` counts the
 redos). Each episode's ``info`` records ``profile``, ``operator`` (its group),
 ``success`` (the task succeeded at some step), ``length``, ``seed`` (of the initial
-state) and ``attempt``, plus ``competence`` (mg) or ``pair`` (paired). Every recipe gets ``20_percent`` / ``50_percent`` filter keys, sampled uniformly
+state) and ``attempt``, plus ``competence`` (mg) or ``pair`` (paired); the dataset's meta records
+the ``recipe_version`` (:data:`RECIPE_VERSIONS`). Every recipe gets ``20_percent`` / ``50_percent`` filter keys, sampled uniformly
 within each operator (pairs kept together), and a 90/10 train/valid split stratified the
 same way. Per-episode seeds derive from the master seed and the episode index, so the
 same seed gives the same dataset whatever the number of workers.
