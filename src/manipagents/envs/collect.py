@@ -405,16 +405,12 @@ def recipe_version(recipe: str) -> int:
     return RECIPE_VERSIONS.get(recipe, 1)
 
 
-def _collected_version(path: Path) -> int | None:
+def _collected_version(path: Path, episodes: int) -> int | None:
     """The recipe version of the dataset at ``path`` (None when there is no complete dataset)."""
-    import json
+    from manipagents.data.sidecar import read_sidecar
 
-    from manipagents.data.sidecar import SIDECAR_PATH
-
-    if not (path / "meta" / "info.json").is_file() or not (path / SIDECAR_PATH).is_file():
-        return None
-    meta = json.loads((path / SIDECAR_PATH).read_text()).get("meta", {})
-    return int(meta.get("recipe_version", 1))
+    sidecar = read_sidecar(path, episodes) if (path / "meta" / "info.json").is_file() else None
+    return None if sidecar is None else int(sidecar["meta"].get("recipe_version", 1))
 
 
 def cached_demonstrations(
@@ -439,7 +435,7 @@ def cached_demonstrations(
     name = f"{resolve_task(task)}-{profile}-{obs_mode}-{episodes}ep-seed{seed}"
     name += f"-drop{action_dropping:g}" if action_dropping else ""
     path = resolve_cache_dir(None) / "demonstrations" / name
-    if _collected_version(path) != recipe_version(profile):
+    if _collected_version(path, episodes) != recipe_version(profile):
         collect_dataset(
             task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True,
             action_dropping=action_dropping,
