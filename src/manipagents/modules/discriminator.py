@@ -1,0 +1,105 @@
+"""The GAIL discriminator of Zhu et al. 2018: an object-centric MLP that outputs one logit.
+
+`D_psi(s[, a]) = sigmoid(MLP([features(s)[, a]]))` (Sec. III-B.3, App. A, App. C). The
+module returns the logit, not the probability: the loss and the reward take it through
+stable log-sigmoid / softplus functions (see `GAILDiscriminatorLoss` and `gail_reward`
+in `manipagents.losses`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+from torch import nn
+from torchrl.modules import MLP
+
+from manipagents.modules.encoders import ObservationEncoder
+
+__all__ = ["Discriminator"]
+
+
+class Discriminator(TensorDictModuleBase):
+    """`logit = MLP([x_1, ..., x_k[, a]])`, MLP 100-64 with tanh and one linear output (App. A).
+
+    Object-centric by configuration (Sec. III-B.3, App. C): it reads only the entries
+    named in `feature_shapes` (typically the task's object features,
+    `("observation", "object")`) and, when `action_dim` is given, the action. Everything
+    else in the TensorDict (arm and gripper proprioception, images, the simulator state)
+    is never read, so it can neither influence the logit nor receive gradients. Leave the
+    action out to discriminate on states alone (Fig. 5a). Entries are flattened and
+    concatenated in sorted key order (`in_keys`), cast to float32, and the logit is
+    written to `out_key` with shape `[*B, 1]`; any leading batch dimensions work.
+
+    Args:
+        feature_shapes: the observation entries the discriminator reads and the shape
+            of one sample of each (low-dimensional, no batch dimensions).
+        action_dim: size of the action, or `None` for a state-only discriminator.
+        hidden_dims: MLP hidden sizes, `(100, 64)` in App. A.
+        action_key: where the action is read. Defaults to `"action"`.
+        out_key: where the logit is written. Defaults to `"disc_logit"`.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> disc = Discriminator({("observation", "object"): (10,)})
+        >>> disc.in_keys
+        [('observation', 'object')]
+        >>> batch = TensorDict({("observation", "object"): torch.zeros(4, 10),
+        ...                     ("observation", "robot0_eef_pos"): torch.zeros(4, 3)}, [4])
+        >>> disc(batch)["disc_logit"].shape
+        torch.Size([4, 1])
+    """
+
+    def __init__(
+        self,
+        feature_shapes: Mapping[NestedKey, Sequence[int]],
+        *,
+        action_dim: int | None = None,
+        hidden_dims: Sequence[int] = (100, 64),
+        action_key: NestedKey = "action",
+        out_key: NestedKey = "disc_logit",
+    ) -> None:
+        super().__init__()
+        if not feature_shapes:
+            raise ValueError("feature_shapes is empty: the discriminator needs at least one observation entry")
+        shapes = {unravel_key(key): tuple(int(s) for s in shape) for key, shape in feature_shapes.items()}
+        images = [key for key, shape in shapes.items() if len(shape) == 3]
+        if images:
+            raise ValueError(
+                f"the discriminator reads low-dimensional features, but {images} have image shapes "
+                f"{[shapes[key] for key in images]}: give it object features (App. C) instead"
+            )
+        if action_dim is not None:
+            action_key = unravel_key(action_key)
+            if action_key in shapes:
+                raise ValueError(f"{action_key!r} is both a feature and the action key")
+            shapes[action_key] = (int(action_dim),)
+        self.encoder = ObservationEncoder(shapes)
+        self.mlp = MLP(
+            in_features=self.encoder.out_dim,
+            out_features=1,
+            num_cells=list(hidden_dims),
+            activation_class=nn.Tanh,
+        )
+        self.in_keys: list[NestedKey] = list(self.encoder.in_keys)
+        self.out_keys: list[NestedKey] = [unravel_key(out_key)]
+        self.reads_action = action_dim is not None
+
+    def logits(self, tensordict: TensorDictBase) -> torch.Tensor:
+        """The logit `[*B, 1]` of the samples in `tensordict`, without writing it anywhere."""
+        values = []
+        for key in self.in_keys:
+            value = tensordict.get(key, None)
+            if value is None:
+                present = sorted(tensordict.keys(include_nested=True, leaves_only=True), key=str)
+                raise KeyError(f"the discriminator reads {key!r}, which this TensorDict lacks; it holds {present}")
+            values.append(value)
+        return self.mlp(self.encoder(*values))
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict.set(self.out_keys[0], self.logits(tensordict))
+        return tensordict
