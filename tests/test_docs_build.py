@@ -11,8 +11,9 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 
-pytest.importorskip("mkdocs")
-pytest.importorskip("mkdocstrings")
+DOCS_EXTRA = 'the docs build needs the [docs] extra: pip install -e ".[docs]"'
+pytest.importorskip("mkdocs", reason=DOCS_EXTRA)
+pytest.importorskip("mkdocstrings", reason=DOCS_EXTRA)
 
 
 @pytest.mark.slow

@@ -1,10 +1,14 @@
 """Package-level contracts: light imports and a working console script."""
 
 import os
+import shutil
 import subprocess
 import sys
+import sysconfig
+from importlib.metadata import entry_points
 
 import numpy as np
+import pytest
 
 
 def _modules_after(statement: str) -> set[str]:
@@ -23,12 +27,21 @@ def test_importing_the_data_layer_does_not_import_lerobot_or_simulators():
         assert heavy not in added, f"import manipagents.data imported {heavy}"
 
 
-def test_console_script_lists_its_subcommands():
-    out = subprocess.run(
-        [sys.executable, "-m", "manipagents.cli", "--help"], capture_output=True, text=True, check=True
-    )
-    for command in ("info", "convert", "collect", "train"):
-        assert command in out.stdout
+def _installed_script() -> str:
+    """The `manipagents` console script installed next to this interpreter (`[project.scripts]`)."""
+    (entry_point,) = entry_points(group="console_scripts", name="manipagents")
+    assert entry_point.value == "manipagents.cli:main"
+    script = shutil.which("manipagents", path=sysconfig.get_path("scripts"))
+    assert script is not None, f"no manipagents script in {sysconfig.get_path('scripts')}: run pip install -e ."
+    return script
+
+
+@pytest.mark.parametrize("launcher", ["console script", "python -m"])
+def test_console_script_lists_its_subcommands(launcher):
+    command = [_installed_script()] if launcher == "console script" else [sys.executable, "-m", "manipagents.cli"]
+    out = subprocess.run([*command, "--help"], capture_output=True, text=True, check=True).stdout
+    assert out.startswith("usage: manipagents ")
+    assert "{info,convert,collect,train}" in out
 
 
 def test_info_prints_the_dataset_summary(tmp_path):
@@ -38,10 +51,9 @@ def test_info_prints_the_dataset_summary(tmp_path):
     episodes = write_our_dataset(root, lengths=(6, 9, 7), filter_keys={"better": [0, 2], "worse": [1]})
     env = {"MANIPAGENTS_CACHE": str(tmp_path / "cache")}
     out = subprocess.run(
-        [sys.executable, "-m", "manipagents.cli", "info", str(root)],
-        capture_output=True, text=True, check=True, env={**os.environ, **env},
+        [_installed_script(), "info", str(root)], capture_output=True, text=True, check=True, env={**os.environ, **env},
     ).stdout
-    assert "v3.0" in out
+    assert f"dataset     {root}" in out and "v3.0" in out
     assert f"frames      {sum(len(e['action']) for e in episodes)}" in out
     assert "episodes    3" in out
     assert "observation.state" in out and "float32" in out and "(3,)" in out

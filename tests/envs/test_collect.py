@@ -20,7 +20,16 @@ from manipagents.envs.collect import (
     run_collect,
 )
 
-lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+LEROBOT_REASON = (
+    "cross-check against LeRobot's reader: needs lerobot 0.4.x, which the [dev] extra installs only on "
+    "Python 3.10/3.11 (no supported lerobot release runs on Python 3.12+)"
+)
+
+
+@pytest.fixture(scope="module")
+def lerobot_dataset():
+    """LeRobot's `lerobot_dataset` module (the reference reader); skips the test where it is missing."""
+    return pytest.importorskip("lerobot.datasets.lerobot_dataset", reason=LEROBOT_REASON)
 
 
 def _table(root):
@@ -37,7 +46,7 @@ def lift_ph(tmp_path_factory):
     return collect_dataset("Lift", "ph", 3, "low_dim", root, seed=7, show_progress=False)
 
 
-def test_lerobot_dataset_loads_the_rolled_out_values(lift_ph):
+def test_lerobot_dataset_loads_the_rolled_out_values(lift_ph, lerobot_dataset):
     dataset = lerobot_dataset.LeRobotDataset("local/lift_ph", root=lift_ph)
     assert dataset.num_episodes == 3 and dataset.fps == 20
     expected = [_frames(_rollout(("Lift", "low_dim", 84, spec, 0.0))[1]) for spec in plan_episodes("Lift", "ph", 3, 7)]
@@ -162,7 +171,7 @@ def test_mg_recipe_checkpoints_are_graded():
     assert all(s.max_steps == 150 and s.fixed_length and s.keep_failures for s in specs)
 
 
-def test_image_dataset_stores_exact_frames(tmp_path):
+def test_image_dataset_stores_exact_frames(tmp_path, lerobot_dataset):
     root = collect_dataset("Stack", "ph", 1, "image", tmp_path / "img", image_mode="image", image_size=32,
                            show_progress=False)
     dataset = lerobot_dataset.LeRobotDataset("local/img", root=root)
@@ -177,14 +186,27 @@ def test_image_dataset_stores_exact_frames(tmp_path):
     assert "observation.object" in dataset.features  # image datasets keep the low-dim observations
 
 
+@pytest.fixture(scope="module")
+def collected_with_one_and_two_workers(tmp_path_factory):
+    root = tmp_path_factory.mktemp("workers")
+    return tuple(
+        collect_dataset("Lift", "mh", 6, "image", root / name, workers=workers, seed=3, image_size=32,
+                        show_progress=False)
+        for name, workers in (("one", 1), ("two", 2))
+    )
+
+
 @pytest.mark.slow
-def test_same_seed_same_dataset_with_workers_and_video(tmp_path):
-    one = collect_dataset("Lift", "mh", 6, "image", tmp_path / "one", workers=1, seed=3, image_size=32,
-                          show_progress=False)
-    two = collect_dataset("Lift", "mh", 6, "image", tmp_path / "two", workers=2, seed=3, image_size=32,
-                          show_progress=False)
+def test_same_seed_same_dataset_with_one_or_two_workers(collected_with_one_and_two_workers):
+    one, two = collected_with_one_and_two_workers
     assert _table(one).equals(_table(two))
     assert _sidecar(one) == _sidecar(two)
+    assert sorted(p.relative_to(one) for p in one.rglob("*.mp4")) == sorted(p.relative_to(two) for p in two.rglob("*.mp4"))
+
+
+@pytest.mark.slow
+def test_lerobot_decodes_the_collected_video(collected_with_one_and_two_workers, lerobot_dataset):
+    one, _ = collected_with_one_and_two_workers
     video = lerobot_dataset.LeRobotDataset("local/one", root=one, video_backend="pyav")  # torchcodec needs system FFmpeg
     spec = plan_episodes("Lift", "mh", 6, 3)[0]
     frames = _frames(_rollout(("Lift", "all", 32, spec, 0.0))[1])

@@ -8,7 +8,7 @@ from torchrl.envs.utils import check_env_specs
 from manipagents.envs import make_env, reset_to_state
 from manipagents.envs.demonstrators import make_demonstrator
 
-pytest.importorskip("dm_control")
+pytest.importorskip("dm_control", reason="the Jaco tasks need dm_control, a core dependency: reinstall with pip install -e .")
 
 
 @pytest.fixture(scope="module")
