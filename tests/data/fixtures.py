@@ -23,6 +23,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from manipagents.data.checksums import CHECKSUMS_PATH, write_checksums
+
 STATE_DIM, ACTION_DIM = 3, 2
 IMAGE_SHAPE = (32, 32, 3)
 CAMERA = "observation.images.front"
@@ -110,9 +112,11 @@ def write_our_dataset(
     fps: int = 10,
     seed: int = 0,
     state: bool = False,
+    checksums: bool = True,
     **writer_kwargs,
 ) -> list[dict[str, np.ndarray]]:
-    """Write a v3.0 dataset with :class:`~manipagents.data.LeRobotWriter`."""
+    """Write a v3.0 dataset with :class:`~manipagents.data.LeRobotWriter` (without its
+    `meta/checksums.json` when `checksums` is False, as other writers leave it out)."""
     from manipagents.data.writer import LeRobotWriter
 
     finalize = {k: writer_kwargs.pop(k) for k in ("splits", "filter_keys", "meta") if k in writer_kwargs}
@@ -126,6 +130,8 @@ def write_our_dataset(
         writer.add_episode(ep, task=task_of(e), info={"length": length})
         episodes.append(ep)
     writer.finalize(**finalize)
+    if not checksums:
+        (Path(root) / CHECKSUMS_PATH).unlink()
     return episodes
 
 
@@ -138,12 +144,14 @@ def write_v2_dataset(
     fps: int = 10,
     seed: int = 0,
     video_fps: int | None = None,
+    checksums: bool = False,
 ) -> list[dict[str, np.ndarray]]:
     """Lay out a v2.1 (or v2.0) dataset by hand, one parquet (and mp4) per episode.
 
     Vectors are stored as variable-length lists (as ``datasets`` < 4 wrote them). With
     ``video_fps`` set to a multiple of ``fps``, each mp4 holds extra frames between the
     episode's frames (a negated image), so only timestamp lookup finds the right ones.
+    With `checksums`, the digests of the files are recorded by `write_checksums`.
     """
     from manipagents.data.video import VideoEncoder
 
@@ -213,6 +221,8 @@ def write_v2_dataset(
     else:
         everything = {k: np.concatenate([ep[k] for ep in episodes]) for k in episodes[0] if k != CAMERA}
         _write_json(root / "meta/stats.json", _numpy_stats(everything))
+    if checksums:
+        write_checksums(root)
     return episodes
 
 

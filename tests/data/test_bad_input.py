@@ -29,7 +29,7 @@ V3_EPISODES = "meta/episodes/chunk-000/file-000.parquet"
 
 @pytest.fixture
 def v3(tmp_path):
-    write_our_dataset(tmp_path / "v3", lengths=LENGTHS)
+    write_our_dataset(tmp_path / "v3", lengths=LENGTHS, checksums=False)
     return tmp_path / "v3"
 
 
@@ -60,10 +60,11 @@ def test_missing_dataset_or_info_json(tmp_path, v3):
 
 def test_invalid_info_json(v3):
     (v3 / "meta/info.json").write_text('{"codebase_version": "v3.0", "fps": ')
-    with pytest.raises(DatasetError, match=r"info.json is not valid JSON"):
+    with pytest.raises(DatasetError, match=r"info.json: cannot read the JSON file \(JSONDecodeError"):
         open_(v3)
     (v3 / "meta/info.json").write_text('{"codebase_version": "v3.0", "fps": 10}')
-    with pytest.raises(DatasetError, match=r"info.json: missing required field\(s\) \['features'\]"):
+    with pytest.raises(DatasetError, match=r"info.json: missing required field\(s\) "
+                                           r"\['features', 'total_episodes', 'total_frames'\]"):
         open_(v3)
 
 
@@ -111,7 +112,7 @@ def test_missing_parquet_files(v3, v2):
 
 
 def test_missing_video_files(tmp_path):
-    write_our_dataset(tmp_path / "v3", lengths=LENGTHS, image_mode="video")
+    write_our_dataset(tmp_path / "v3", lengths=LENGTHS, image_mode="video", checksums=False)
     write_v2_dataset(tmp_path / "v2", lengths=LENGTHS, video=True)
     (tmp_path / "v3/videos" / CAMERA / "chunk-000/file-000.mp4").unlink()
     with pytest.raises(DatasetError, match=rf"file-000.mp4: video file of '{CAMERA}' for episode\(s\) \[0, 1, 2\]"):
@@ -192,7 +193,7 @@ def test_video_size_differs_from_info_json(tmp_path):
 
 def test_undecodable_png(tmp_path):
     root = tmp_path / "ds"
-    write_our_dataset(root, lengths=LENGTHS, image_mode="image")
+    write_our_dataset(root, lengths=LENGTHS, image_mode="image", checksums=False)
 
     def garble(column):
         column = column.combine_chunks()
@@ -201,7 +202,7 @@ def test_undecodable_png(tmp_path):
         return pa.StructArray.from_arrays([pa.array(blobs, pa.binary()), column.field("path")], names=["bytes", "path"])
 
     rewrite_parquet(root / V3_DATA, replace_column(CAMERA, garble))
-    with pytest.raises(DatasetError, match=rf"episode 1, frame 1: image '{CAMERA}' cannot be decoded"):
+    with pytest.raises(DatasetError, match=rf"episode 1, frame 1: cannot read image '{CAMERA}'"):
         open_(root)
 
 
@@ -261,5 +262,6 @@ def test_importing_the_data_package_does_not_import_lerobot():
 
 def test_corrupt_parquet_file(v3):
     (v3 / V3_DATA).write_bytes(b"PAR1 not really parquet")
-    with pytest.raises(DatasetError, match=r"file-000.parquet: not a readable parquet file"):
+    with pytest.raises(DatasetError, match=r"file-000.parquet: cannot read the parquet data "
+                                           r"\(ArrowInvalid: Parquet magic bytes"):
         open_(v3)

@@ -3,10 +3,12 @@
 * :func:`load_lerobot` opens a local dataset folder as a :class:`LeRobotSource`;
 * :func:`make_replay_buffer` samples steps, sequences, subgoals or transitions from it;
 * :class:`Normalizer` / :func:`compute_stats` normalise observations and actions;
-* :class:`LeRobotWriter` writes v3.0 datasets; :func:`convert_robomimic` converts
+* :class:`LeRobotWriter` writes v3.0 datasets (with `write_checksums` digests that
+  `load_lerobot` verifies); :func:`convert_robomimic` converts
   robomimic hdf5 files.
 """
 
+from .checksums import verify_checksums, write_checksums
 from .convert_robomimic import convert_robomimic
 from .errors import DatasetError
 from .format import FeatureSpec
@@ -34,4 +36,6 @@ __all__ = [
     "make_replay_buffer",
     "make_splits",
     "select_episodes",
+    "verify_checksums",
+    "write_checksums",
 ]

@@ -10,15 +10,16 @@ episode) are supported; both are described by the same :class:`DatasetLayout`.
 from __future__ import annotations
 
 import json
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from .boundary import reading
 from .errors import DatasetError
 from .keys import NestedKey, feature_to_key
+from .schema import FEATURE_SCHEMA, INFO_SCHEMA, validate
 
 __all__ = [
     "FeatureSpec",
@@ -115,18 +116,10 @@ def feature_key(name: str) -> NestedKey:
 
 
 def parse_feature(name: str, spec: Any, where: str) -> FeatureSpec:
-    """Validate one ``features`` entry of ``info.json`` and build its :class:`FeatureSpec`."""
-    if not isinstance(spec, dict) or "dtype" not in spec or "shape" not in spec:
-        raise DatasetError(
-            f"{where}: feature {name!r} must be an object with 'dtype' and 'shape', got {spec!r}"
-        )
+    """Validate one `features` entry of `info.json` and build its `FeatureSpec`."""
+    validate(spec, FEATURE_SCHEMA, where, prefix=f"features.{name}.")
     dtype = spec["dtype"]
-    try:
-        shape = tuple(int(s) for s in spec["shape"])
-    except (TypeError, ValueError):
-        raise DatasetError(
-            f"{where}: feature {name!r} has shape {spec['shape']!r}; expected a list of integers"
-        ) from None
+    shape = tuple(int(s) for s in spec["shape"])
     if dtype not in (*VISUAL_DTYPES, "string"):
         try:
             np.dtype(dtype)
@@ -194,14 +187,11 @@ class DatasetInfo:
 
 
 def read_json(path: Path) -> Any:
-    """Load a JSON file, raising :class:`DatasetError` naming the file when it is invalid."""
-    try:
-        with open(path, encoding="utf-8") as f:
-            return json.load(f)
-    except FileNotFoundError:
-        raise DatasetError(f"{path} not found") from None
-    except (json.JSONDecodeError, UnicodeDecodeError) as err:
-        raise DatasetError(f"{path} is not valid JSON: {err}") from None
+    """Load a JSON file, raising `DatasetError` naming the file when it is missing or invalid."""
+    if not path.is_file():
+        raise DatasetError(f"{path} not found")
+    with reading(path, "the JSON file"):
+        return json.loads(path.read_bytes().decode("utf-8"))
 
 
 def read_info(root: str | Path) -> DatasetInfo:
@@ -215,47 +205,57 @@ def read_info(root: str | Path) -> DatasetInfo:
             "data/ and meta/ (format v2.0, v2.1 or v3.0)"
         )
     raw = read_json(path)
-    if not isinstance(raw, dict):
-        raise DatasetError(f"{path}: expected a JSON object, got {type(raw).__name__}")
-    missing = [k for k in ("codebase_version", "fps", "features") if k not in raw]
-    if missing:
-        raise DatasetError(f"{path}: missing required field(s) {missing}")
-    version = str(raw["codebase_version"])
+    validate(raw, INFO_SCHEMA, str(path))
+    version = raw["codebase_version"]
     if version not in SUPPORTED_VERSIONS:
         raise DatasetError(
             f"{path}: codebase_version {version!r} is not supported; this reader supports "
             f"{', '.join(SUPPORTED_VERSIONS)} (convert older datasets with LeRobot's "
             "conversion scripts first)"
         )
-    if not isinstance(raw["features"], dict) or not raw["features"]:
-        raise DatasetError(f"{path}: 'features' must be a non-empty object")
+    for name, placeholders in _PATH_PLACEHOLDERS[version[:2]].items():
+        _check_template(raw.get(name), name, placeholders, path)
     features = {name: parse_feature(name, spec, str(path)) for name, spec in raw["features"].items()}
     for name in ("episode_index", "frame_index", "timestamp"):
         if name not in features:
             raise DatasetError(f"{path}: feature {name!r} is not declared; every LeRobot dataset has it")
-    try:
-        fps = float(raw["fps"])
-    except (TypeError, ValueError):
-        fps = math.nan
-    if not fps > 0:
-        raise DatasetError(f"{path}: fps must be a positive number, got {raw['fps']!r}")
     return DatasetInfo(
         root=root,
         codebase_version=version,
-        fps=int(round(fps)),
+        fps=int(raw["fps"]),
         robot_type=raw.get("robot_type"),
-        total_episodes=_count(raw, "total_episodes", path),
-        total_frames=_count(raw, "total_frames", path),
+        total_episodes=raw["total_episodes"],
+        total_frames=raw["total_frames"],
         features=features,
         raw=raw,
     )
 
 
-def _count(raw: dict, name: str, path: Path) -> int:
-    value = raw.get(name)
-    if not isinstance(value, int) or value < 0:
-        raise DatasetError(f"{path}: {name} must be a non-negative integer, got {value!r}")
-    return value
+# The placeholders of data_path / video_path per major version, with sample values.
+_PATH_PLACEHOLDERS: dict[str, dict[str, dict[str, Any]]] = {
+    "v3": {
+        "data_path": {"chunk_index": 0, "file_index": 0},
+        "video_path": {"video_key": "observation.images.front", "chunk_index": 0, "file_index": 0},
+    },
+    "v2": {
+        "data_path": {"episode_chunk": 0, "episode_index": 0},
+        "video_path": {"video_key": "observation.images.front", "episode_chunk": 0, "episode_index": 0},
+    },
+}
+
+
+def _check_template(template: str | None, name: str, placeholders: dict[str, Any], path: Path) -> None:
+    """Check that the path template `template` formats with exactly these placeholders."""
+    if template is None:
+        return
+    try:
+        template.format(**placeholders)
+    except (KeyError, IndexError, ValueError, TypeError, AttributeError) as err:
+        names = ", ".join("{" + p + "}" for p in placeholders)
+        raise DatasetError(
+            f"{path}: field {name!r} is {template!r}; expected a path template using only the "
+            f"placeholders {names} ({type(err).__name__}: {err})"
+        ) from None
 
 
 @dataclass(frozen=True)

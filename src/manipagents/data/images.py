@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
+from .boundary import reading
 from .errors import DatasetError
 from .format import FeatureSpec
 
@@ -53,10 +54,8 @@ def decode_image_column(
     def work(i: int) -> None:
         if data[i] is None and paths[i] is None:
             raise DatasetError(f"{where(i)}: image {spec.name!r} has neither bytes nor a path")
-        try:
+        with reading(where(i), f"image {spec.name!r}"):
             arr = _decode_one(data[i], paths[i], base, spec.shape[-1])
-        except (OSError, ValueError) as err:
-            raise DatasetError(f"{where(i)}: image {spec.name!r} cannot be decoded: {err}") from None
         if arr.shape != spec.shape:
             raise DatasetError(
                 f"{where(i)}: image {spec.name!r} has shape {arr.shape} (H, W, C); "

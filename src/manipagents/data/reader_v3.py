@@ -19,8 +19,10 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from .boundary import reading
 from .errors import DatasetError
 from .format import STATS_PATH, DatasetInfo, DatasetLayout, EpisodeEntry, read_json, stats_from_json
+from .schema import NON_NEGATIVE_INT, NON_NEGATIVE_NUMBER, STRING_LIST, Field, Schema, nullable, validate
 
 __all__ = ["read_layout_v3", "read_tasks_parquet"]
 
@@ -35,11 +37,12 @@ log = logging.getLogger(__name__)
 def read_layout_v3(info: DatasetInfo) -> DatasetLayout:
     """Read the episode metadata of a v3.0 dataset and check it against ``info.json``."""
     root = info.root
-    columns = ["episode_index", "length", "data/chunk_index", "data/file_index",
-               "dataset_from_index", "dataset_to_index"]
+    schema = {c: Field(NON_NEGATIVE_INT) for c in _EPISODE_COLUMNS}
     for key in info.video_features:
-        columns += [f"videos/{key}/chunk_index", f"videos/{key}/file_index", f"videos/{key}/from_timestamp"]
-    table = _read_episode_tables(root, columns, optional=["tasks"])
+        schema[f"videos/{key}/chunk_index"] = schema[f"videos/{key}/file_index"] = Field(NON_NEGATIVE_INT)
+        schema[f"videos/{key}/from_timestamp"] = Field(NON_NEGATIVE_NUMBER)
+    schema["tasks"] = Field(nullable(STRING_LIST), required=False)
+    table = _read_episode_tables(root, schema)
     rows = {c: table.column(c).to_pylist() for c in table.column_names}
     rows.setdefault("tasks", [()] * table.num_rows)
     num = table.num_rows
@@ -83,27 +86,32 @@ def read_layout_v3(info: DatasetInfo) -> DatasetLayout:
     return DatasetLayout(info, episodes, read_tasks_parquet(root / TASKS_PATH), _read_stats(root))
 
 
-def _read_episode_tables(root: Path, columns: list[str], optional: list[str]) -> pa.Table:
+_EPISODE_COLUMNS = ("episode_index", "length", "data/chunk_index", "data/file_index",
+                    "dataset_from_index", "dataset_to_index")
+
+
+def _read_episode_tables(root: Path, schema: Schema) -> pa.Table:
+    """The episode metadata tables, with the columns of `schema`, checked row by row."""
     files = sorted((root / EPISODES_DIR).glob("*/*.parquet"))
     if not files:
         raise DatasetError(
             f"{root / EPISODES_DIR}: no episode metadata; expected "
             "meta/episodes/chunk-XXX/file-XXX.parquet files (LeRobot format v3.0)"
         )
+    columns = [c for c, f in schema.items() if f.required]
     tables = []
     for path in files:
-        try:
-            schema = pq.read_schema(path)
-        except (OSError, pa.ArrowException) as err:
-            raise DatasetError(f"{path}: not a readable parquet file: {err}") from None
-        missing = [c for c in columns if c not in schema.names]
-        if missing:
-            raise DatasetError(f"{path}: episode metadata lacks column(s) {missing}")
-        try:
-            tables.append(pq.read_table(path, columns=columns + [c for c in optional if c in schema.names]))
-        except (OSError, pa.ArrowException) as err:
-            raise DatasetError(f"{path}: cannot read the episode metadata: {err}") from None
-    return pa.concat_tables(tables, promote_options="permissive")
+        with reading(path, "the episode metadata"):
+            names = pq.read_schema(path).names
+            missing = [c for c in columns if c not in names]
+            if missing:
+                raise DatasetError(f"{path}: episode metadata lacks column(s) {missing}")
+            table = pq.read_table(path, columns=[c for c in schema if c in names])
+            for i, row in enumerate(table.to_pylist()):
+                validate(row, schema, f"{path}, row {i}")
+        tables.append(table)
+    with reading(root / EPISODES_DIR, "the episode metadata files together"):
+        return pa.concat_tables(tables, promote_options="permissive")
 
 
 def _check_files(episodes: list[EpisodeEntry], info: DatasetInfo) -> None:
@@ -128,10 +136,11 @@ def read_tasks_parquet(path: Path) -> dict[int, str]:
     """``task_index -> task`` from ``meta/tasks.parquet`` (task strings in the pandas index)."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing; expected the task table of a v3.0 dataset")
-    try:
-        table = pq.read_table(path)
-    except (OSError, pa.ArrowException) as err:
-        raise DatasetError(f"{path}: not a readable parquet file: {err}") from None
+    with reading(path, "the task table"):
+        return _tasks(pq.read_table(path), path)
+
+
+def _tasks(table: pa.Table, path: Path) -> dict[int, str]:
     names = table.column_names
     if "task_index" not in names:
         raise DatasetError(f"{path}: no 'task_index' column (columns: {names})")
@@ -153,4 +162,6 @@ def _read_stats(root: Path) -> dict[str, dict[str, np.ndarray]]:
     if not path.is_file():
         log.warning("%s is missing: the dataset has no statistics", path)
         return {}
-    return stats_from_json(read_json(path), str(path))
+    raw = read_json(path)
+    with reading(path, "the statistics"):
+        return stats_from_json(raw, str(path))

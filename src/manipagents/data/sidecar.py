@@ -19,6 +19,7 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
+from .checksums import verify_checksums
 from .errors import DatasetError
 from .format import read_json
 
@@ -32,6 +33,7 @@ def read_sidecar(root: Path, num_episodes: int) -> dict[str, Any] | None:
     path = root / SIDECAR_PATH
     if not path.is_file():
         return None
+    verify_checksums(root, only=[SIDECAR_PATH])
     raw = read_json(path)
     if not isinstance(raw, dict):
         raise DatasetError(f"{path}: expected a JSON object")
@@ -41,7 +43,8 @@ def read_sidecar(root: Path, num_episodes: int) -> dict[str, Any] | None:
         "episode_info": raw.get("episode_info") or [{} for _ in range(num_episodes)],
         "meta": raw.get("meta") or {},
     }
-    if not isinstance(out["episode_info"], list) or len(out["episode_info"]) != num_episodes:
+    info = out["episode_info"]
+    if not isinstance(info, list) or len(info) != num_episodes or not all(isinstance(i, dict) for i in info):
         raise DatasetError(f"{path}: 'episode_info' must be a list of {num_episodes} objects (one per episode)")
     if not isinstance(out["meta"], dict):
         raise DatasetError(f"{path}: 'meta' must be an object")

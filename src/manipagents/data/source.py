@@ -25,6 +25,7 @@ import torch
 from tensordict import TensorDictBase
 
 from .cache import build_cache, build_dropped, entry_name, fingerprint, load_cache, read_manifest, resolve_cache_dir
+from .checksums import verify_checksums
 from .errors import DatasetError
 from .format import FeatureSpec, parse_feature, read_info, stats_from_json
 from .sidecar import parse_info_splits, read_sidecar
@@ -174,6 +175,7 @@ def load_lerobot(
     entry = resolve_cache_dir(cache_dir) / entry_name(root, fingerprint(root))
     manifest = None if rebuild else read_manifest(entry)
     if manifest is None:
+        verify_checksums(root)
         if info.codebase_version == "v3.0":
             from .reader_v3 import read_layout_v3 as read_layout
         else:

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .boundary import reading
 from .errors import DatasetError
 
 __all__ = ["decode_at_timestamps", "VideoEncoder", "video_info", "DEFAULT_TOLERANCE_S"]
@@ -58,7 +59,7 @@ def decode_at_timestamps(
         write(int(order[j]), frame)
         j += 1
 
-    try:
+    with reading(path, "the video"):
         with av.open(str(path)) as container:
             if not container.streams.video:
                 raise DatasetError(f"{path}: the file has no video stream")
@@ -79,8 +80,6 @@ def decode_at_timestamps(
                     prev = cur
             finally:
                 frames.close()
-    except av.error.FFmpegError as err:
-        raise DatasetError(f"{path}: cannot decode video: {err}") from None
     if j < len(order):
         if prev is None:
             raise DatasetError(f"{path}: the video holds no frame")

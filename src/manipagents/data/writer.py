@@ -14,7 +14,9 @@ True
 Episodes are written as they are added (parquet row groups of a few episodes, frames
 appended to one mp4 stream per video feature), so memory holds about one episode at a
 time. The dataset is assembled in a hidden folder next to ``root`` and renamed into
-place by :meth:`LeRobotWriter.finalize`.
+place by :meth:`LeRobotWriter.finalize`, which also records the SHA-256 of every file in
+`meta/checksums.json` (see `manipagents.data.checksums`), so a damaged file is found
+when the dataset is opened instead of loading with wrong values.
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tensordict import is_tensor_collection
 
+from .checksums import write_checksums
 from .episode_stats import aggregate_stats, episode_stats
 from .errors import DatasetError, suggest
 from .format import DEFAULT_FEATURES, INFO_PATH, STATS_PATH, VISUAL_DTYPES, FeatureSpec, parse_feature, stats_to_json
@@ -302,6 +305,7 @@ class LeRobotWriter:
         (self.tmp / STATS_PATH).write_text(json.dumps(stats, indent=2))
         (self.tmp / INFO_PATH).write_text(json.dumps(self._info(splits), indent=2))
         write_sidecar(self.tmp, splits=splits, filter_keys=filter_keys, episode_info=self.episode_info, meta=meta)
+        write_checksums(self.tmp)
         if self.root.exists():
             if not self.overwrite and any(self.root.iterdir()):
                 raise FileExistsError(f"{self.root} appeared while writing; pass overwrite=True to replace it")
