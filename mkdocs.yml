@@ -48,6 +48,7 @@ nav:
       - Environment transforms: transforms.md
       - Reproduce the robomimic study: robomimic-study.md
       - Add your own task: add-task.md
+      - Add an algorithm: add-algorithm.md
   - Algorithms:
       - BC: algorithms/bc.md
       - BC-RNN: algorithms/bc-rnn.md
@@ -55,6 +56,7 @@ nav:
       - BCQ: algorithms/bcq.md
       - CQL: algorithms/cql.md
       - IRIS: algorithms/iris.md
+      - GAIL + PPO: algorithms/gail-ppo.md
   - API reference:
       - manipagents.data: api/data.md
       - manipagents.envs: api/envs.md

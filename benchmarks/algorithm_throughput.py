@@ -9,7 +9,8 @@ backward passes, every optimiser's step and the target updates —
   and of ``cql/low_dim/ph`` (Table 14), set up as ``train()`` does
   (:func:`~manipagents.trainers.cores.configure_cores`), in float32 and, for the
   algorithms with an LSTM (HBC, IRIS), with ``train.precision=bf16`` (the LSTM in
-  bfloat16 autocast);
+  bfloat16 autocast; left out, with "bf16: unsupported on this CPU", on a CPU without
+  bfloat16 matrix support);
 * robomimic 0.3.0: ``algo.process_batch_for_training`` + ``algo.train_on_batch`` with the
   same hyperparameters (HBC/IRIS: its paper-config generator's settings, planner latent
   16 as in the tables; BCQ/CQL: every field read from our preset);
@@ -469,14 +470,18 @@ def main() -> None:
     torch.manual_seed(0)
 
     from manipagents.trainers import get_preset
+    from manipagents.trainers.cores import cpu_bf16_unsupported_reason
 
+    bf16 = cpu_bf16_unsupported_reason() is None
+    if not bf16:
+        print(f"bf16: unsupported on this CPU ({torch.backends.cpu.get_cpu_capability()})")
     results = {}
     for algorithm in args.algorithms:
         for dataset in DATASETS[algorithm]:
             name = preset_name(algorithm, dataset)
             batch_size = args.batch_size or get_preset(name).train.batch_size
             steps = {"ours": ours_step(algorithm, dataset, batch_size, args.seq_len, "fp32")}
-            if algorithm in SEQUENCE_ALGORITHMS:
+            if algorithm in SEQUENCE_ALGORITHMS and bf16:
                 steps["ours_bf16"] = ours_step(algorithm, dataset, batch_size, args.seq_len, "bf16")
             steps["robomimic"] = robomimic_step(algorithm, dataset, batch_size, args.seq_len)
             steps["bare"] = bare_step(algorithm, dataset, batch_size, args.seq_len)

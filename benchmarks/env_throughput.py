@@ -1,4 +1,5 @@
-"""Environment throughput, side by side in one run: our Lift, dm_control's Jaco, robosuite's Lift.
+"""Environment throughput, side by side in one run: our Lift, dm_control's Jaco, robosuite's Lift,
+and our TorchRL path against our gymnasium API.
 
 Every environment steps with uniformly random actions on one pinned CPU core (one thread
 for numpy / torch / the software renderer); the figure is the median over ``--repeats``
@@ -7,12 +8,24 @@ it runs in its own virtualenv: pass its interpreter with ``--robosuite-python`` 
 ``ROBOSUITE_PYTHON`` environment variable); without one that row is skipped.
 
     python benchmarks/env_throughput.py --robosuite-python robosuite-venv/bin/python
+    python benchmarks/env_throughput.py --section torchrl   # only the TorchRL comparison
 
-Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasps; TorchRL
-``make_env``; two 84x84 cameras), dm_control
-``lift_brick_features`` (the ``manipulation`` suite's raw ``Environment.step``), robosuite
-``Lift`` (Panda, default OSC_POSE controller, low-dim; one 84x84 camera with
-``--robosuite-camera``). Ratios are printed against robosuite and dm_control.
+Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasps; two
+84x84 cameras), dm_control ``lift_brick_features`` (the ``manipulation`` suite's raw
+``Environment.step``), robosuite ``Lift`` (Panda, default OSC_POSE controller, low-dim;
+one 84x84 camera with ``--robosuite-camera``). Ratios are printed against robosuite and
+dm_control.
+
+The TorchRL section times ``env.rollout(n, policy)`` (the path of online training; the
+policy replays pre-drawn random actions, as the gymnasium loop does) for ``make_env``
+with 1 and 8 envs and the batched ``ManipulationTorchEnv(num_envs=N)`` under the same
+``StepCounter`` + ``InitTracker`` wrapping, against our gymnasium API (one env in a plain
+loop; ``gymnasium.vector.SyncVectorEnv`` of 8 for reference). The "floor" rows run the
+same envs with tasks that return a cached step instead of stepping MuJoCo: the cost of
+TorchRL's per-step work plus our wrapper, which bounds the ratio at
+``t_gym / (t_gym + t_floor)``. Rows run in alternating rounds; wall-clock and
+process-CPU rates are both reported (on a shared machine the CPU-time ratio is the
+steadier one).
 """
 
 from __future__ import annotations
@@ -101,21 +114,112 @@ def ours_demonstrations(steps: int, repeats: int) -> float:
     return statistics.median(rates)
 
 
-def ours_torchrl(steps: int, repeats: int) -> float:
+def _rates(run, steps: int) -> tuple[float, float]:
+    """(wall-clock, process-CPU) steps/s of ``run()``, which makes ``steps`` env steps."""
+    wall, cpu = time.perf_counter(), time.process_time()
+    run()
+    return steps / (time.perf_counter() - wall), steps / (time.process_time() - cpu)
+
+
+def _gym_runner(num_envs: int, steps: int):
+    """A timed run of ``steps`` env steps through the gymnasium API (``SyncVectorEnv`` for several)."""
+    import gymnasium
+
+    from manipagents.envs import Lift
+
+    rng = np.random.default_rng(0)
+    if num_envs == 1:
+        env = Lift(terminate_on_success=False)
+        actions = rng.uniform(-1, 1, (steps, 7)).astype(np.float32)
+    else:
+        env = gymnasium.vector.SyncVectorEnv([lambda: Lift(terminate_on_success=False)] * num_envs)
+        actions = rng.uniform(-1, 1, (steps // num_envs, num_envs, 7)).astype(np.float32)
+    env.reset(seed=0)
+
+    def run():
+        for a in actions:
+            env.step(a)
+
+    return run, len(actions) * num_envs
+
+
+def _torchrl_runner(env, steps: int):
+    """A timed ``env.rollout`` of ``steps`` env steps whose policy replays pre-drawn random actions."""
     import torch
 
+    num_envs = int(np.prod(env.batch_size)) if env.batch_size else 1
+    batch_steps = steps // num_envs
+    actions = torch.rand(batch_steps, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    env.set_seed(0)
+
+    def run():
+        replay = iter(actions)
+        env.rollout(batch_steps, lambda td: td.set("action", next(replay)), break_when_any_done=False)
+
+    env.rollout(3)  # warm-up: first reset and spec caches
+    return run, batch_steps * num_envs
+
+
+def _physics_free(env):
+    """``env`` whose tasks return their first step's output instead of stepping MuJoCo."""
+    for task in env.tasks:
+        out = task.step(np.zeros(7, np.float32))
+        task.step = lambda action, out=out: out
+    return env
+
+
+def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, dict[str, float]]:
+    """Gymnasium API vs the TorchRL path, rows timed in alternating rounds (medians)."""
+    import torch
+    from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
+
     from manipagents.envs import make_env
+    from manipagents.envs.torchrl_env import ManipulationTorchEnv
 
     torch.set_num_threads(1)
-    env = make_env("Lift", seed=0, horizon=10**9, terminate_on_success=False)
-    state = {"td": env.reset()}
+    horizon = 10**9
+    task = dict(terminate_on_success=False)
 
-    def step(action):
-        td = state["td"]
-        td["action"] = torch.from_numpy(action)
-        state["td"] = env.step(td)["next"]
+    def wrapped(base):
+        return TransformedEnv(base, Compose(StepCounter(max_steps=horizon), InitTracker()))
 
-    return _median_rate(step, lambda: state.update(td=env.reset()), steps, repeats, 7)
+    rows = {
+        "gymnasium, 1 env": _gym_runner(1, steps),
+        "gymnasium SyncVectorEnv, 8 envs": _gym_runner(8, steps),
+        "TorchRL make_env, 1 env": _torchrl_runner(make_env("Lift", seed=0, horizon=horizon, **task), steps),
+    }
+    eight = make_env("Lift", num_envs=8, seed=0, horizon=horizon, **task)
+    rows[f"TorchRL make_env, 8 envs ({type(eight.base_env).__name__})"] = _torchrl_runner(eight, steps)
+    for n in batch_sizes:
+        env = wrapped(ManipulationTorchEnv("Lift", num_envs=n, **task))
+        rows[f"TorchRL ManipulationTorchEnv(num_envs={n})"] = _torchrl_runner(env, steps)
+    floors = {}
+    for n in [None, *batch_sizes]:
+        floors[n or 1] = f"floor: same, physics-free, {n or 1} env{'s' if n else ''}"
+        env = wrapped(_physics_free(ManipulationTorchEnv("Lift", num_envs=n, **task)))
+        rows[floors[n or 1]] = _torchrl_runner(env, steps)
+
+    samples: dict[str, list[tuple[float, float]]] = {name: [] for name in rows}
+    for _ in range(repeats):
+        for name, (run, n_steps) in rows.items():
+            samples[name].append(_rates(run, n_steps))
+    results = {
+        name: {"wall": statistics.median(w for w, _ in v), "cpu": statistics.median(c for _, c in v)}
+        for name, v in samples.items()
+    }
+    anchor = results["gymnasium, 1 env"]
+    print(f"\n{'TorchRL path vs gymnasium (Lift low-dim)':52s} {'steps/s':>9s} {'ratio':>6s} "
+          f"{'CPU steps/s':>12s} {'ratio':>6s}")
+    for name, r in results.items():
+        r["ratio_wall"], r["ratio_cpu"] = r["wall"] / anchor["wall"], r["cpu"] / anchor["cpu"]
+        print(f"{name:52s} {r['wall']:9.1f} {r['ratio_wall']:6.2f} {r['cpu']:12.1f} {r['ratio_cpu']:6.2f}")
+    print("ratios: steps/s over the gymnasium loop of one env")
+    gym_time = 1.0 / anchor["cpu"]
+    for n, name in floors.items():
+        floor_time = 1.0 / results[name]["cpu"]
+        print(f"best ratio the wrapper's per-step work allows with {n:2d} env{'s' if n > 1 else ' '}: "
+              f"{gym_time / (gym_time + floor_time):.2f} (t_gym / (t_gym + t_floor), CPU time)")
+    return results
 
 
 def dm_control_lift_brick(steps: int, repeats: int) -> float:
@@ -140,23 +244,43 @@ def robosuite_lift(python: str, core: int, steps: int, repeats: int, camera: boo
     return statistics.median(json.loads(out.stdout.strip().splitlines()[-1]))
 
 
-def main(argv: list[str] | None = None) -> dict[str, float]:
+def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--steps", type=int, default=2000, help="steps per timed run")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per environment (median)")
     parser.add_argument("--core", type=int, default=0, help="CPU core to pin to")
+    parser.add_argument("--section", choices=("all", "anchors", "torchrl"), default="all",
+                        help="the anchor table, the TorchRL-vs-gymnasium table, or both")
+    parser.add_argument("--batch-sizes", type=int, nargs="+", default=[8],
+                        help="num_envs of the batched ManipulationTorchEnv rows")
     parser.add_argument("--robosuite-python", default=os.environ.get("ROBOSUITE_PYTHON"),
                         help="python of a virtualenv with robosuite 1.5.2 and mujoco<4")
     parser.add_argument("--robosuite-camera", action="store_true", help="also time robosuite with one camera")
     parser.add_argument("--json", help="write the figures to this file")
     args = parser.parse_args(argv)
     os.sched_setaffinity(0, {args.core})
+    import torch
+
+    print(f"cpu capability {torch.backends.cpu.get_cpu_capability()}, load average {os.getloadavg()}", flush=True)
+    results: dict = {}
+    if args.section in ("all", "anchors"):
+        results["anchors"] = anchors(args)
+    if args.section in ("all", "torchrl"):
+        results["torchrl"] = torchrl_path(args.steps, args.repeats, args.batch_sizes)
+    print(f"load average at the end {os.getloadavg()}")
+    if args.json:
+        with open(args.json, "w") as f:
+            json.dump(results, f, indent=2)
+    return results
+
+
+def anchors(args: argparse.Namespace) -> dict[str, float]:
+    """Our tasks through the gymnasium API against dm_control and robosuite."""
     image_steps = max(args.steps // 4, 100)
     results: dict[str, float] = {}
     rows = [
         ("ours Lift low-dim (gymnasium)", lambda: ours("low_dim", args.steps, args.repeats)),
         ("ours Lift low-dim, scripted grasps (gymnasium)", lambda: ours_demonstrations(args.steps, args.repeats)),
-        ("ours Lift low-dim (TorchRL make_env)", lambda: ours_torchrl(args.steps, args.repeats)),
         ("ours Lift two 84x84 cameras (gymnasium)", lambda: ours("image", image_steps, args.repeats)),
         ("dm_control lift_brick_features", lambda: dm_control_lift_brick(args.steps, args.repeats)),
     ]
@@ -171,12 +295,10 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
         results[name] = run()
         print(f"{name:48s} {results[name]:9.1f} steps/s", flush=True)
     ours_low = results["ours Lift low-dim (gymnasium)"]
-    print(f"\nours low-dim / dm_control lift_brick_features: {ours_low / results['dm_control lift_brick_features']:.2f}x")
+    dm_control = results["dm_control lift_brick_features"]
+    print(f"\nours low-dim / dm_control lift_brick_features: {ours_low / dm_control:.2f}x")
     for name in [n for n in results if n.startswith("robosuite")]:
         print(f"ours low-dim / {name}: {ours_low / results[name]:.1f}x")
-    if args.json:
-        with open(args.json, "w") as f:
-            json.dump(results, f, indent=2)
     return results
 
 

@@ -14,7 +14,8 @@ For each model, in alternating rounds on the same torch and thread count:
   written to disk and memory-mapped, the loss module, fused Adam, PyTorch's native
   LSTM kernels on CPU (:mod:`manipagents.trainers.cores`);
 * ours, bf16 cores (BC-RNN only): the same with ``train.precision=bf16`` (the LSTM in
-  bfloat16 autocast, head, loss and optimiser in float32);
+  bfloat16 autocast, head, loss and optimiser in float32); on a CPU without bfloat16
+  matrix support this row is left out and "bf16: unsupported on this CPU" is printed;
 * robomimic: ``algo.train_on_batch(algo.process_batch_for_training(batch))`` on a
   preallocated batch (robomimic's data loading is not timed);
 * bare: plain ``nn.LSTM`` (PyTorch's native CPU kernels) / ``nn.Sequential`` + linear
@@ -88,7 +89,7 @@ def ours(source, preset: str, device: torch.device, *overrides: str) -> tuple[Ca
     torch.manual_seed(0)
     parts = build_parts(config, spec, source, device)
     buffer = make_replay_buffer(
-        source, parts.sample_kind, batch_size=BATCH, keys=parts.sample_keys, seed=0, device=device, **parts.sampler_kwargs
+        source, parts.sample_kind, batch_size=BATCH, keys=parts.sample_keys(source), seed=0, device=device, **parts.sampler_kwargs
     )
     trainer = OfflineTrainer(config, parts, spec, train_buffer=buffer, device=device)
     return (lambda: trainer.optimize(buffer.sample())), buffer.sample
@@ -233,12 +234,17 @@ def main() -> None:
         print("robomimic is not installed: comparing with the bare step only")
 
     print(f"torch {torch.__version__}, {args.threads} threads, device {device}, {source.num_frames} frames")
+    from manipagents.trainers.cores import cpu_bf16_unsupported_reason
+
+    bf16 = device.type != "cpu" or cpu_bf16_unsupported_reason() is None
+    if not bf16:
+        print(f"bf16: unsupported on this CPU ({torch.backends.cpu.get_cpu_capability()})")
     results, lines = {}, []
     for model in args.models:
         spec = MODELS[model]
         step, sample = ours(source, spec["preset"], device)
         methods: dict[str, Callable[[], None]] = {"ours": step}
-        if spec["rnn"]:
+        if spec["rnn"] and bf16:
             methods["ours (bf16 cores)"] = ours(source, spec["preset"], device, "train.precision=bf16")[0]
         if have_robomimic:
             methods["robomimic"] = robomimic_step(spec["rnn"], device)

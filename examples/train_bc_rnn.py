@@ -39,6 +39,7 @@ from manipagents.trainers import (
     run_overrides,
     train,
 )
+from manipagents.trainers.cores import Bf16UnsupportedError, require_cpu_bf16
 
 
 def parse_args() -> argparse.Namespace:
@@ -51,7 +52,13 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--min-std", type=float, default=0.01, help="floor of the GMM scales (Table 8: 1e-4)")
     parser.add_argument("--sample-modes", action="store_true", help="roll out with low-noise mode sampling (App. J)")
     parser.add_argument("--precision", default="fp32", choices=("fp32", "bf16"), help="bf16: LSTM in bfloat16 autocast")
-    return parser.parse_args()
+    args = parser.parse_args()
+    if args.precision == "bf16":
+        try:
+            require_cpu_bf16()  # before the demonstrations are generated
+        except Bf16UnsupportedError as error:
+            parser.error(str(error))
+    return args
 
 
 def main() -> None:

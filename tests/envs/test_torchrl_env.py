@@ -1,8 +1,12 @@
 """TorchRL side of the tabletop tasks: specs, keys, batching, horizons, state resets."""
 
+import functools
+
 import numpy as np
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.envs import Compose, InitTracker, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 
 from manipagents.envs import default_horizon, make_env, reset_to_state
@@ -80,6 +84,81 @@ def test_demonstration_curriculum_resets():
     assert (env.reset()["state"] - stored).abs().amax(-1).min() > 0
     with pytest.raises(ValueError, match="random_reset_prob"):
         env.set_reset_states([stored.numpy()], random_reset_prob=2.0)
+
+
+def test_privileged_state_is_the_simulator_qpos_and_qvel():
+    env = make_env("Lift", extra_obs=("privileged",), seed=0)
+    task = env.base_env.task
+    # hand free joint 7 + two fingers + cube free joint 7; velocities 6 + 2 + 6
+    assert (task.model.nq, task.model.nv) == (16, 14)
+    td = env.rollout(3)
+    priv = td["next", "observation", "privileged_state"]
+    assert priv.shape == (3, 30) and priv.dtype == torch.float32
+    expected = np.concatenate([task.data.qpos, task.data.qvel]).astype(np.float32)
+    np.testing.assert_array_equal(priv[-1].numpy(), expected)
+    # lifting the cube by 10 cm changes exactly its height entry
+    cube_z = task.model.jnt_qposadr[task.model.joint("cube_free").id] + 2
+    task.data.qpos[cube_z] += 0.1
+    moved = env.reset(state=task.get_state())["observation", "privileged_state"]
+    changed = (moved != priv[-1]).nonzero().flatten().tolist()
+    assert changed == [cube_z]
+    assert moved[cube_z].item() == pytest.approx(priv[-1, cube_z].item() + 0.1, abs=1e-6)
+
+
+def _fixed_actions(env, steps):
+    actions = iter(torch.rand(steps, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1)
+    return lambda td: td.set("action", next(actions))
+
+
+def test_batched_env_emits_what_a_serial_env_of_single_envs_emits():
+    def wrap(base):
+        return TransformedEnv(base, Compose(StepCounter(max_steps=4), InitTracker()))
+
+    kwargs = dict(reward="staged", extra_obs=("privileged",))
+    serial = wrap(SerialEnv(3, functools.partial(ManipulationTorchEnv, "Lift", **kwargs)))
+    batched = wrap(ManipulationTorchEnv("Lift", num_envs=3, **kwargs))
+    check_env_specs(batched)
+    assert batched.set_seed(7) == serial.set_seed(7)
+    a = serial.rollout(10, _fixed_actions(serial, 10), break_when_any_done=False)
+    b = batched.rollout(10, _fixed_actions(batched, 10), break_when_any_done=False)
+    assert b.batch_size == a.batch_size == (3, 10)
+    assert set(b.keys(True, True)) == set(a.keys(True, True))
+    for key in a.keys(True, True):
+        torch.testing.assert_close(b[key], a[key], rtol=0, atol=0, msg=f"{key} differs")
+    assert a["is_init"][:, 4].all()  # the horizon reset happened inside the rollout
+
+
+def test_batched_env_images_and_specs():
+    env = ManipulationTorchEnv("Stack", num_envs=2, obs_mode="all", image_size=32)
+    check_env_specs(env)
+    td = env.rollout(2)
+    assert td["next", "observation", "images", "agentview"].shape == (2, 2, 32, 32, 3)
+    with pytest.raises(RuntimeError, match="tasks"):
+        env.task
+
+
+def test_batched_env_partial_and_state_resets():
+    env = ManipulationTorchEnv("PickPlaceCan", num_envs=3)
+    env.set_seed(1)
+    start = env.reset()
+    td = start.set("action", torch.zeros(3, 7))
+    after = env.step(td)["next"]
+    time_of = 0  # the flat state starts with the simulation time
+    assert (after["state"][:, time_of] > 0).all()
+    after["_reset"] = torch.tensor([[True], [False], [True]])
+    out = env.reset(after)
+    assert out["state"][:, time_of].tolist() == [0.0, after["state"][1, time_of].item(), 0.0]
+    torch.testing.assert_close(out["state"][1], after["state"][1], rtol=0, atol=0)
+    assert env.tasks[1].data.time > 0  # the unmarked task was not reset
+
+    torch.testing.assert_close(env.reset(state=start["state"])["state"], start["state"], rtol=0, atol=0)
+    wrapped = TransformedEnv(env, StepCounter())
+    restored = reset_to_state(wrapped, start["state"])  # one state per task (list_of_kwargs)
+    torch.testing.assert_close(restored["state"], start["state"], rtol=0, atol=0)
+    with pytest.raises(ValueError, match=r"batch of 3 PickPlaceCan tasks"):
+        env.reset(state=start["state"][:2])
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        env.reset(stat=start["state"])
 
 
 @pytest.mark.slow

@@ -27,7 +27,8 @@ def test_train_iris_generates_a_dataset_trains_evaluates_and_reports(tmp_path):
     assert (run / "checkpoints" / "last.pt").is_file()
     assert (run / "learning_curves.png").is_file()
     assert any((run / "logs").rglob("*.csv"))
-    assert any((run / "videos").glob("best_success_epoch_*.mp4")) or "no rollout video" in result.stdout
+    videos = list((run / "videos").glob("epoch_*.mp4"))
+    assert (videos and f"rollout video:   {run / 'videos'}" in result.stdout) or "no rollout video" in result.stdout
     assert f"checkpoints:     {run / 'checkpoints'}" in result.stdout
     (dataset,) = (tmp_path / "cache" / "demonstrations").iterdir()
     assert dataset.name == "Lift-mh-low_dim-12ep-seed0" and (dataset / "meta" / "info.json").is_file()

@@ -15,7 +15,8 @@ from torchrl.modules import ProbabilisticActor
 from torchrl.objectives import CQLLoss as TorchRLCQLLoss
 from torchrl.objectives import SoftUpdate
 
-from manipagents.losses.cql import CQLLoss, CQLPolicy, TanhGaussianHead, make_tanh_gaussian_actor
+from manipagents.losses.cql import CQLLoss
+from manipagents.modules.tanh_gaussian import make_tanh_gaussian_actor
 from manipagents.modules.critics import QEnsemble, QNetwork
 
 OBS = ("observation", "state")
@@ -406,25 +407,6 @@ def test_differs_from_torchrl_cql_where_torchrl_is_wrong():
     ours_3, ours_1 = our_qvalue_grad(alpha_prime), our_qvalue_grad(1.0)
     torch.testing.assert_close(ours_3[..., :2], ours_1[..., :2])  # state weights: TD gradient only
     assert (ours_3[..., 2:] - ours_1[..., 2:]).abs().sum() > 0  # action weights: alpha' scales the conservative part
-
-
-def test_cql_policy_acts_with_tanh_of_the_mean():
-    actor = make_tanh_gaussian_actor(SHAPES, A, hidden_dims=(8,))
-    td = TensorDict({OBS: torch.randn(5, 2)}, [5])
-    action = CQLPolicy(actor)(td.clone())["action"]
-    torch.testing.assert_close(action, torch.tanh(actor(td.clone())["loc"]))
-
-
-def test_tanh_gaussian_head_limits():
-    head = TanhGaussianHead(3, 2, hidden_dims=())
-    last = head.mlp[0]
-    assert last.weight.abs().max() <= 1e-3
-    with torch.no_grad():
-        last.weight.zero_()
-        last.bias.copy_(torch.tensor([20.0, -20.0, 10.0, -10.0]))
-    loc, scale = head(torch.zeros(1, 3))
-    torch.testing.assert_close(loc, torch.tensor([[9.0, -9.0]]))
-    torch.testing.assert_close(scale, torch.tensor([[7.5, 0.007]]))
 
 
 def test_critic_ranks_dataset_actions_above_random_ones():

@@ -7,6 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from manipagents.data.replay import make_replay_buffer
+from manipagents.losses import BCRNNLoss
 from manipagents.losses.hbc import HBCLoss
 from manipagents.modules import make_actor
 from manipagents.modules.hierarchical import SubgoalPlanner
@@ -19,7 +20,7 @@ SHAPES = {POS: (2,)}
 def _loss(mode: str = "separate", hidden: int = 16, **kwargs) -> HBCLoss:
     planner = SubgoalPlanner(SHAPES, SHAPES, latent_dim=2, hidden_dims=(hidden,), num_modes=3)
     actor = make_actor(SHAPES, 2, head="deterministic", mlp_dims=(), rnn={"hidden_size": hidden}, goal_shapes=SHAPES)
-    return HBCLoss(planner, actor, mode=mode, **kwargs)
+    return HBCLoss(planner, BCRNNLoss(actor), mode=mode, **kwargs)
 
 
 def _batch(b: int = 8, t: int = 5) -> TensorDict:
@@ -79,7 +80,7 @@ def test_subgoal_targets_are_the_observations_h_steps_ahead_clamped_at_the_episo
     assert bool((anchors + horizon > last).any()) and bool((anchors + horizon <= last).any())
     shapes = {("observation", k): (d,) for k, d in OBS_SHAPES.items()}
     planner = SubgoalPlanner(shapes, shapes, latent_dim=2, hidden_dims=(8,), num_modes=2)
-    loss = HBCLoss(planner, make_actor(shapes, 7, head="deterministic", mlp_dims=(), rnn={"hidden_size": 8}, goal_shapes=shapes))
+    loss = HBCLoss(planner, BCRNNLoss(make_actor(shapes, 7, head="deterministic", mlp_dims=(), rnn={"hidden_size": 8}, goal_shapes=shapes)))
     torch.manual_seed(2)
     out = loss(batch)
     # the same planner term from the dataset rows t (condition) and min(t + H, last) (target)
@@ -118,7 +119,7 @@ def test_cascade_actor_follows_planner_samples_not_dataset_subgoals():
     proposal = loss.planner.propose(batch[:, 0])
     window = batch.clone()
     window.set(("goal", *POS), proposal.unsqueeze(1).expand(-1, batch.shape[1], -1))
-    separate = HBCLoss(loss.planner, loss.actor_network)
+    separate = HBCLoss(loss.planner, loss.actor_loss)
     assert torch.allclose(separate(window)["loss_actor"], first)
 
 

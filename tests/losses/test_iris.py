@@ -9,7 +9,7 @@ from torchrl.objectives import SoftUpdate
 
 from manipagents.data.replay import make_replay_buffer
 from manipagents.data.splits import make_splits
-from manipagents.losses import BCQLoss
+from manipagents.losses import BCQLoss, BCRNNLoss
 from manipagents.losses.iris import IRISLoss
 from manipagents.modules import VAE, PerturbationActor, make_actor, make_qvalue_ensemble
 from manipagents.modules.hierarchical import SubgoalPlanner, ValueGuidedPlanner
@@ -27,7 +27,7 @@ def _loss(hidden: int = 16, perturbation: bool = False, shapes=SHAPES, action_di
     sampler = VAE(action_dim, shapes, latent_dim=2, encoder_dims=(hidden,), decoder_dims=(hidden,), output_squash="tanh")
     critic = make_qvalue_ensemble(shapes, action_dim, hidden_dims=(hidden,))
     perturb = PerturbationActor(shapes, action_dim, (hidden,)) if perturbation else None
-    return IRISLoss(planner, actor, BCQLoss(sampler, critic, perturb, kl_weight=0.5))
+    return IRISLoss(planner, BCRNNLoss(actor), BCQLoss(sampler, critic, perturb, kl_weight=0.5))
 
 
 def _batch(b: int = 8, t: int = 4) -> TensorDict:
@@ -63,11 +63,11 @@ def test_errors_name_what_is_missing():
     with pytest.raises(KeyError, match="reward"):
         loss(_batch().exclude(("next", "reward")))
     with pytest.raises(TypeError, match="BCQLoss"):
-        IRISLoss(loss.planner, loss.actor_network, loss.actor_loss)
+        IRISLoss(loss.planner, loss.actor_loss, loss.actor_loss)
     other = {("observation", "other"): (2,)}
     value = BCQLoss(VAE(2, other, latent_dim=2, encoder_dims=(4,), decoder_dims=(4,)), make_qvalue_ensemble(other, 2, hidden_dims=(4,)))
     with pytest.raises(ValueError, match="subgoals do not hold"):
-        IRISLoss(loss.planner, loss.actor_network, value)
+        IRISLoss(loss.planner, loss.actor_loss, value)
 
 
 def test_value_transitions_are_the_dataset_transitions_the_windows_start_with():

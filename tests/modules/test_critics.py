@@ -1,4 +1,4 @@
-"""Critics, the critic ensemble, BCQ's perturbation actor and argmax-Q rollout policy, Bellman targets."""
+"""Critics, the critic ensemble, BCQ's perturbation actor and argmax-Q rollout policy."""
 
 import pytest
 import torch
@@ -11,7 +11,6 @@ from manipagents.modules.critics import (
     PolicySampler,
     QEnsemble,
     QNetwork,
-    bellman_target,
     cat_broadcast,
     make_qvalue_ensemble,
 )
@@ -160,21 +159,3 @@ def test_policy_sampler_draws_from_the_actor_distribution():
     dist = sampler.distribution(obs)
     torch.testing.assert_close(samples.mean(1), dist.mean, atol=0.05, rtol=0)
     torch.testing.assert_close(sampler.log_prob(obs, samples[:, 0]), dist.log_prob(samples[:, 0]))
-
-
-def test_bellman_target_known_values():
-    reward = torch.tensor([[1.0], [2.0], [0.5]])
-    terminated = torch.tensor([[False], [True], [False]])
-    next_value = torch.tensor([[10.0], [10.0], [-4.0]])
-    torch.testing.assert_close(
-        bellman_target(reward, terminated, next_value, 0.9), torch.tensor([[10.0], [2.0], [-3.1]])
-    )
-    discount = torch.tensor([[0.5], [0.5], [0.25]])
-    torch.testing.assert_close(
-        bellman_target(reward, terminated, next_value, discount, infinite_horizon=True),
-        torch.tensor([[6.0], [4.0], [-0.5]]),
-    )
-    with pytest.raises(ValueError, match="same shape"):
-        bellman_target(reward.squeeze(-1), terminated, next_value, 0.9)
-    with pytest.raises(ValueError, match="discount"):
-        bellman_target(reward, terminated, next_value, discount.squeeze(-1))

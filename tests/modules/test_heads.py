@@ -56,9 +56,9 @@ def test_every_gmm_head_parameter_gets_a_gradient():
 
 @pytest.mark.parametrize("shape", [(6, 5), (4, 3, 5)])
 def test_mlp_relu_gradients_match_the_out_of_place_reference(shape):
-    from manipagents.modules.heads import _mlp
+    from manipagents.modules.heads import make_mlp
 
-    mlp = _mlp(5, 2, (8, 8))
+    mlp = make_mlp(5, 2, (8, 8))
     reference = torch.nn.Sequential(*[torch.nn.ReLU() if isinstance(m, torch.nn.ReLU) else m for m in mlp])
     x = torch.randn(*shape)
     mlp(x).square().sum().backward()

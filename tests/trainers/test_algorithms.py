@@ -43,7 +43,7 @@ def test_optimisers_partition_the_trainable_parameters(name):
     from manipagents.data.replay import make_replay_buffer
 
     batch = make_replay_buffer(
-        source, parts.sample_kind, batch_size=8, keys=parts.sample_keys, seed=0, **parts.sampler_kwargs
+        source, parts.sample_kind, batch_size=8, keys=parts.sample_keys(source), seed=0, **parts.sampler_kwargs
     ).sample()
     out = parts.loss(batch)
     for group in parts.optimizers:

@@ -6,9 +6,8 @@ import json
 
 import pytest
 
+from manipagents.trainers import BCConfig, BCRNNConfig
 from manipagents.trainers.config import (
-    BCConfig,
-    BCRNNConfig,
     ConfigError,
     TrainConfig,
     apply_overrides,

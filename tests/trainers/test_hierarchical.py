@@ -67,7 +67,8 @@ def test_iris_parts_give_the_value_its_own_optimisers_and_updater():
     for key in expected.keys(True, True):
         torch.testing.assert_close(value.target_qvalue_network_params.get(key), expected.get(key))
     assert parts.sample_kind == "subgoal" and parts.sampler_kwargs == {"seq_len": 10, "goal_horizon": 10}
-    assert ("next", "reward") in parts.sample_keys and ("next", "terminated") in parts.sample_keys
+    keys = parts.sample_keys(SyntheticSource())
+    assert ("next", "reward") in keys and ("next", "terminated") in keys
     assert parts.policy.planner.num_subgoals == 100 and parts.policy.planner.value.num_action_samples == 100
 
 

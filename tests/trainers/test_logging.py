@@ -34,7 +34,8 @@ def test_run_logger_writes_csv_and_png_and_truncates_on_resume(tmp_path):
     assert _rows(scalars / "train" / "loss.csv") == [(1, 3.0), (2, 2.0)]
     assert _rows(scalars / "eval" / "success_rate.csv") == [(2, 0.4)]
     again.log_epoch(3, {"train/loss": 0.5})
-    assert _rows(scalars / "train" / "loss.csv") == [(1, 3.0), (2, 2.0), (3, 0.5)]
+    # the kept rows are rewritten with the LF endings the logger appends with
+    assert (scalars / "train" / "loss.csv").read_bytes() == b"1,3.0\n2,2.0\n3,0.5\n"
     assert [row["epoch"] for row in again.history] == [1, 2, 3]
 
 

@@ -153,7 +153,6 @@ def test_each_optimiser_applies_only_the_gradients_of_its_own_terms():
         optimizers=[OptimizerGroup("a", sgd(loss.a), ("loss_a",)), OptimizerGroup("b", sgd(loss.b), ("loss_b",))],
         policy=nn.Identity(),
         sample_kind="step",
-        sample_keys=["x"],
     )
     spec = DataSpec(obs_shapes={"x": (3,)}, obs_dtypes={"x": "float32"}, action_dim=2)
     trainer = OfflineTrainer(TrainConfig(), parts, spec, train_buffer=None)

@@ -37,8 +37,11 @@ import numpy as np
 import torch
 from tensordict import MemoryMappedTensor, TensorDict, TensorDictBase
 
+from .boundary import reading
+from .checksums import dataset_files
 from .errors import DatasetError
 from .format import DatasetLayout, stats_to_json
+from .keys import key_tuple
 from .sidecar import SIDECAR_PATH
 
 __all__ = [
@@ -55,7 +58,6 @@ __all__ = [
 
 CACHE_FORMAT = 1
 MANIFEST = "manifest.json"
-_FINGERPRINT_DIRS = ("meta", "data", "videos", "images")
 _SIGNALS = {
     "next.reward": torch.float32,
     "next.done": torch.bool,
@@ -84,12 +86,7 @@ def fingerprint(root: Path) -> str:
     does not take part)."""
     h = hashlib.blake2b(digest_size=12)
     h.update(f"cache-format-{CACHE_FORMAT}".encode())
-    files = []
-    for top in _FINGERPRINT_DIRS:
-        for dirpath, dirnames, filenames in os.walk(root / top):
-            dirnames[:] = sorted(d for d in dirnames if not d.startswith("."))
-            files += [Path(dirpath) / f for f in filenames if not f.startswith(".")]
-    for path in sorted(files):
+    for path in dataset_files(root):
         rel = path.relative_to(root).as_posix()
         if rel == SIDECAR_PATH:
             continue
@@ -137,7 +134,7 @@ class _Converter:
         shapes["is_init"] = ((1,), torch.bool)
         for key in self.next_observation_keys():
             spec = self.features[key]
-            shapes[("next",) + _as_tuple(spec.key)] = (spec.row_shape, _torch_dtype(spec.numpy_dtype))
+            shapes[("next",) + key_tuple(spec.key)] = (spec.row_shape, _torch_dtype(spec.numpy_dtype))
         td = TensorDict({}, batch_size=[n])
         for key, (shape, dtype) in shapes.items():
             td.set(key, torch.zeros((), dtype=dtype).expand(n, *shape))
@@ -177,7 +174,6 @@ class _Converter:
 
     # parquet -----------------------------------------------------------------
     def _read_parquet(self, progress: Callable[[int], None]) -> None:
-        import pyarrow as pa
         import pyarrow.parquet as pq
 
         from .parquet import check_schema
@@ -190,23 +186,25 @@ class _Converter:
         row = 0
         for path, eps in by_file.items():
             expected = sum(e.length for e in eps)
-            try:
-                pf = pq.ParquetFile(path)
-            except (OSError, pa.ArrowException) as err:
-                raise DatasetError(f"{path}: not a readable parquet file: {err}") from None
-            check_schema(pf.schema_arrow, self.features, path)
-            if pf.metadata.num_rows != expected:
-                raise DatasetError(
-                    f"{path}: holds {pf.metadata.num_rows} rows but the episode metadata gives "
-                    f"{expected} frames to its episode(s) {[e.episode_index for e in eps][:10]}"
-                )
-            try:
+            with reading(path, "the parquet data"):
+                pf = pq.ParquetFile(path, page_checksum_verification=True)
+                check_schema(pf.schema_arrow, self.features, path)
+                if pf.metadata.num_rows != expected:
+                    raise DatasetError(
+                        f"{path}: holds {pf.metadata.num_rows} rows but the episode metadata gives "
+                        f"{expected} frames to its episode(s) {[e.episode_index for e in eps][:10]}"
+                    )
+                first = row
                 for batch in pf.iter_batches(batch_size=256 if has_images else _CHUNK, columns=columns):
+                    if row + batch.num_rows > first + expected:
+                        break
                     self._write_batch(batch, row, path, columns)
                     row += batch.num_rows
                     progress(batch.num_rows)
-            except pa.ArrowException as err:
-                raise DatasetError(f"{path}: cannot read the parquet data: {err}") from None
+                if row != first + expected:
+                    raise DatasetError(
+                        f"{path}: its pages hold another number of rows than the {expected} its footer gives"
+                    )
 
     def _write_batch(self, batch, row: int, path: Path, columns: list[str]) -> None:
         from .images import decode_image_column
@@ -319,13 +317,9 @@ class _Converter:
         done.copy_(terminated | truncated | last)
         for name in self.next_observation_keys():
             key = self.features[name].key
-            src, out = self.td.get(key), self.td.get(("next",) + _as_tuple(key))
+            src, out = self.td.get(key), self.td.get(("next",) + key_tuple(key))
             for a in range(0, self.n, _CHUNK):
                 out[a:a + _CHUNK] = src[nxt[a:a + _CHUNK]]
-
-
-def _as_tuple(key) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)
 
 
 def _torch_dtype(dtype: np.dtype) -> torch.dtype:

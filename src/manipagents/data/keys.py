@@ -6,7 +6,9 @@
 
 from __future__ import annotations
 
-__all__ = ["feature_to_key", "key_to_feature", "NestedKey"]
+from tensordict.utils import unravel_key
+
+__all__ = ["feature_to_key", "key_to_feature", "key_tuple", "NestedKey"]
 
 NestedKey = str | tuple[str, ...]
 
@@ -20,3 +22,9 @@ def feature_to_key(name: str) -> NestedKey:
 def key_to_feature(key: NestedKey) -> str:
     """Join a TensorDict key back into a dotted LeRobot feature name."""
     return key if isinstance(key, str) else ".".join(key)
+
+
+def key_tuple(key: NestedKey) -> tuple[str, ...]:
+    """A key as a flat tuple of strings: `"action"` → `("action",)`, `("a", ("b", "c"))` → `("a", "b", "c")`."""
+    key = unravel_key(key)
+    return (key,) if isinstance(key, str) else tuple(key)

@@ -28,7 +28,7 @@ from torchrl.data import TensorDictReplayBuffer, TensorStorage
 from torchrl.data.replay_buffers.samplers import Sampler
 
 from .errors import DatasetError, suggest
-from .keys import NestedKey
+from .keys import NestedKey, key_tuple
 
 __all__ = ["make_replay_buffer", "EpisodeSampler", "EpisodeStorage", "SampleSpec", "SampleKind"]
 
@@ -198,7 +198,7 @@ class EpisodeStorage(TensorStorage):
         if self.lazy_next_keys:
             nxt = self._storage.get("observation")[self.next_index[rows]]
             for key in self.lazy_next_keys:
-                out.set(("next", "observation") + _as_tuple(key), nxt.get(key))
+                out.set(("next", "observation") + key_tuple(key), nxt.get(key))
         return out
 
     def _n_step(
@@ -349,7 +349,3 @@ def _ranges(lengths: torch.Tensor) -> torch.Tensor:
     total = int(lengths.sum())
     starts = torch.cumsum(lengths, 0) - lengths
     return torch.arange(total) - torch.repeat_interleave(starts, lengths)
-
-
-def _as_tuple(key: NestedKey) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)

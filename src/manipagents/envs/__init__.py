@@ -5,6 +5,8 @@
   (:class:`Stack`), registered with gymnasium as ``manipagents/<Task>-v0``;
 * :func:`make_env`: the same tasks (and dm_control's Jaco tasks, ``"jaco/<task>"``) as
   TorchRL environments with our nested observation keys;
+* `DemoCurriculumReset`: demonstration states clustered by task stage, to start episodes
+  from (Zhu et al.'s reset curriculum);
 * :func:`~manipagents.envs.demonstrators.make_demonstrator`: scripted operators of
   controllable quality; :func:`~manipagents.envs.collect.collect_dataset` writes their
   demonstrations as LeRobot datasets.
@@ -24,6 +26,7 @@ if "mujoco" not in sys.modules and not os.environ.get("DISPLAY"):
 import gymnasium  # noqa: E402
 
 from manipagents.envs.base import ManipulationEnv  # noqa: E402
+from manipagents.envs.curriculum import DemoCurriculumReset  # noqa: E402
 from manipagents.envs.registry import GYM_IDS, TASKS, default_horizon, resolve_task  # noqa: E402
 from manipagents.envs.tasks import Lift, NutAssemblySquare, PickPlaceCan, Stack  # noqa: E402
 from manipagents.envs.torchrl_env import (  # noqa: E402
@@ -47,6 +50,7 @@ __all__ = [
     "make_env",
     "reset_to_state",
     "ManipulationTorchEnv",
+    "DemoCurriculumReset",
 ]
 
 for _name, _cls in TASKS.items():

@@ -30,7 +30,12 @@ Observations (robomimic names, float32; quaternions scalar-last ``(x, y, z, w)``
   ``robot0_joint_vel`` [7] (group ``"joint"``). The gripper has no arm, so its seven
   "joints" are the generalized coordinates of a virtual Cartesian arm: end-effector
   position relative to the home position (3), orientation relative to the home orientation
-  as a rotation vector (3) and finger opening (1).
+  as a rotation vector (3) and finger opening (1);
+* on request (group `"privileged"`), `privileged_state` [nq + nv]: the simulator's
+  generalized positions and velocities (`qpos`, `qvel`: hand pose and fingers, object
+  poses; their velocities), the privileged input of Zhu et al.'s value function
+  (Sec. III-B2). It leaves out the mocap target, controls and solver warm start that
+  `state` also holds.
 
 ``state`` is the flat float64 MuJoCo state (time, qpos, qvel, actuator activations, solver
 warm start, ctrl, mocap pose): :meth:`ManipulationEnv.set_state` restores it exactly, so
@@ -66,6 +71,7 @@ __all__ = [
     "CAMERAS",
     "OBS_MODES",
     "EXTRA_OBS_GROUPS",
+    "PRIVILEGED_STATE",
     "POS_SCALE",
     "ROT_SCALE",
     "CONTROL_FREQ",
@@ -86,17 +92,21 @@ HAND_DOWN = np.array([0.0, 1.0, 0.0, 0.0])  # (w, x, y, z): approach axis pointi
 CAMERAS = ("agentview", "robot0_eye_in_hand")
 OBS_MODES = ("low_dim", "image", "all")
 REWARD_MODES = ("sparse", "staged")
+PRIVILEGED_STATE = "privileged_state"
 EXTRA_OBS_GROUPS = {
     "eef_vel": ("robot0_eef_vel_lin", "robot0_eef_vel_ang", "robot0_gripper_qvel"),
     "joint": ("robot0_joint_pos_cos", "robot0_joint_pos_sin", "robot0_joint_vel"),
+    "privileged": (PRIVILEGED_STATE,),
 }
-_EXTRA_DIMS = {
+# sizes of the extra observations; the privileged state's is the model's nq + nv
+_EXTRA_DIMS: dict[str, int | None] = {
     "robot0_eef_vel_lin": 3,
     "robot0_eef_vel_ang": 3,
     "robot0_gripper_qvel": 2,
     "robot0_joint_pos_cos": 7,
     "robot0_joint_pos_sin": 7,
     "robot0_joint_vel": 7,
+    PRIVILEGED_STATE: None,
 }
 _STATE_SPEC = int(
     mujoco.mjtState.mjSTATE_TIME
@@ -154,7 +164,8 @@ class ManipulationEnv(gymnasium.Env):
         reward: ``"sparse"`` (1 on success, else 0) or ``"staged"`` (Zhu et al. App. C).
         image_size: height and width of the camera images.
         cameras: camera names rendered in the image modes.
-        extra_obs: extra observation names or groups (``"eef_vel"``, ``"joint"``).
+        extra_obs: extra observation names or groups (`"eef_vel"`, `"joint"`,
+            `"privileged"`).
         terminate_on_success: end the episode (``terminated=True``) at the first success,
             as robomimic's evaluation does.
         render_mode: ``None`` or ``"rgb_array"`` (front camera, ``render_size`` pixels).
@@ -201,6 +212,7 @@ class ManipulationEnv(gymnasium.Env):
         self.image_size = int(image_size)
         self.cameras = tuple(cameras)
         self.extra_obs = _expand_extra_obs(extra_obs)
+        self._kinematic_extras = any(name != PRIVILEGED_STATE for name in self.extra_obs)
         self.terminate_on_success = terminate_on_success
         self.render_mode = render_mode
         self.render_size = int(render_size)
@@ -390,7 +402,8 @@ class ManipulationEnv(gymnasium.Env):
         if self.obs_mode in ("low_dim", "all"):
             obs["object"] = box(self.object_dim)
         for name in self.extra_obs:
-            obs[name] = box(_EXTRA_DIMS[name])
+            size = _EXTRA_DIMS[name]
+            obs[name] = box(self.model.nq + self.model.nv if size is None else size)
         if self.obs_mode in ("image", "all"):
             shape = (self.image_size, self.image_size, 3)
             for cam in self.cameras:
@@ -421,6 +434,14 @@ class ManipulationEnv(gymnasium.Env):
 
     def _extra_observation(self) -> dict[str, np.ndarray]:
         d = self.data
+        values = {PRIVILEGED_STATE: np.concatenate([d.qpos, d.qvel])}
+        if self._kinematic_extras:
+            values.update(self._kinematic_observation())
+        return {name: values[name].astype(np.float32) for name in self.extra_obs}
+
+    def _kinematic_observation(self) -> dict[str, np.ndarray]:
+        """The end-effector velocity and virtual-joint extras (robomimic App. E.3)."""
+        d = self.data
         mujoco.mj_objectVelocity(
             self.model, d, mujoco.mjtObj.mjOBJ_SITE, self._eef_site, self._vel6, 0
         )
@@ -435,7 +456,7 @@ class ManipulationEnv(gymnasium.Env):
             ]
         )
         joint_vel = np.concatenate([lin, ang, [finger_qvel[0] - finger_qvel[1]]])
-        values = {
+        return {
             "robot0_eef_vel_lin": lin,
             "robot0_eef_vel_ang": ang,
             "robot0_gripper_qvel": finger_qvel,
@@ -443,7 +464,6 @@ class ManipulationEnv(gymnasium.Env):
             "robot0_joint_pos_sin": np.sin(joints),
             "robot0_joint_vel": joint_vel,
         }
-        return {name: values[name].astype(np.float32) for name in self.extra_obs}
 
     def _make_renderer(self, size: int) -> mujoco.Renderer:
         _select_headless_gl()

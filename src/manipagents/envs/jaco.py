@@ -40,11 +40,13 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
-from torchrl.envs import Compose, DMControlWrapper, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, TransformedEnv
+from torchrl.envs import DMControlWrapper, TransformedEnv
 
 from manipagents.envs.demonstrators.profiles import OperatorProfile
 from manipagents.envs.geometry import quat_conj, quat_mul, quat_to_rotvec, wxyz_to_xyzw, xyzw_to_wxyz, yaw_of, yaw_quat
+from manipagents.envs.registry import default_horizon
 from manipagents.envs.rewards import LIFT_STAGES, STACK_STAGES, StagedReward
+from manipagents.envs.torchrl_env import wrap_env
 
 __all__ = ["JacoEnv", "JacoDemonstrator", "make_jaco_env", "JACO_TASKS"]
 
@@ -53,7 +55,6 @@ _HAND = "jaco_arm/jaco_hand/"
 _REACH_DISTANCE = 0.03
 _LIFT_HEIGHT = 0.05
 _JACO_LIFT_TO = 0.42  # dm_control's lift target: the brick's lowest vertex 0.3 m above the floor
-_DEFAULT_HORIZON = {"lift_brick": 250, "stack_2_bricks": 500}  # Zhu et al.: 100 / 500 steps at 20 Hz
 
 
 def _split_name(name: str, obs_mode: str) -> tuple[str, str]:
@@ -267,24 +268,19 @@ def make_jaco_env(
 
     ``obs_mode="low_dim"`` picks the ``_features`` variant and ``"image"`` the
     ``_vision`` one when the name has no suffix. dm_control fixes the camera at 84x84.
+    Episodes last dm_control's 250 steps unless ``horizon`` is shorter (the horizon table,
+    [`default_horizon`][manipagents.envs.default_horizon]).
     """
     if unused:
         raise TypeError(f"unexpected arguments for a Jaco task: {sorted(unused)}")
     if image_size != 84:
         raise ValueError("dm_control's Jaco tasks render 84x84 images only")
-    dm_name, _ = _split_name(name, obs_mode)
+    dm_name, base_task = _split_name(name, obs_mode)
     create = functools.partial(
         JacoEnv, f"jaco/{dm_name}", reward=reward, terminate_on_success=terminate_on_success, device=device
     )
-    if num_envs == 1:
-        base: EnvBase = create()
-    else:
-        base = (ParallelEnv if parallel else SerialEnv)(num_envs, create, device=device)
-    horizon = _DEFAULT_HORIZON[_split_name(name, obs_mode)[1]] if horizon is None else int(horizon)
-    env = TransformedEnv(base, Compose(StepCounter(max_steps=horizon), InitTracker()))
-    if seed is not None:
-        env.set_seed(seed)
-    return env
+    horizon = default_horizon(f"jaco/{base_task}") if horizon is None else horizon
+    return wrap_env(create, num_envs, horizon=horizon, seed=seed, parallel=parallel, device=device)
 
 
 class JacoDemonstrator:

@@ -10,12 +10,13 @@ a step.
 from __future__ import annotations
 
 import functools
-from collections.abc import Sequence
-from typing import Any
+from collections.abc import Callable, Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
+from torchrl._utils import seed_generator
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import (
     Compose,
@@ -31,9 +32,13 @@ from manipagents.envs.base import ManipulationEnv
 from manipagents.envs.registry import TASKS, default_horizon, resolve_task
 from manipagents.envs.transforms.domain_randomization import DomainRandomizationConfig, DomainRandomizer
 
-__all__ = ["ManipulationTorchEnv", "make_env", "reset_to_state", "can_render_offscreen"]
+if TYPE_CHECKING:
+    from manipagents.envs.curriculum import DemoCurriculumReset
+
+__all__ = ["ManipulationTorchEnv", "make_env", "wrap_env", "reset_to_state", "can_render_offscreen"]
 
 _IMAGE_SUFFIX = "_image"
+_CPU = torch.device("cpu")
 
 
 def _obs_key(name: str) -> tuple[str, ...]:
@@ -43,21 +48,34 @@ def _obs_key(name: str) -> tuple[str, ...]:
 
 
 class ManipulationTorchEnv(EnvBase):
-    """A :class:`~manipagents.envs.base.ManipulationEnv` task as a TorchRL ``EnvBase``.
+    """A `ManipulationEnv` task as a TorchRL `EnvBase`, one task or `num_envs` of them.
 
     Args:
-        task: task name (see :func:`~manipagents.envs.registry.resolve_task`).
+        task: task name (see [`resolve_task`][manipagents.envs.registry.resolve_task]).
+        num_envs: `None` for one unbatched task (batch size `[]`); an int for that many
+            tasks stepped one after the other in this process, batch size `[num_envs]`.
+            Seeded alike, the batch gives exactly what `SerialEnv(num_envs, ...)` of
+            unbatched envs gives, without its per-sub-env TensorDict traffic.
         device: device of the output tensors.
-        domain_randomization: a :class:`~manipagents.envs.transforms.DomainRandomizationConfig`
-            to re-sample colours, lights, camera pose and dynamics before every reset
-            (Zhu et al. App. B); it runs in the process that owns the model, so it works
-            in ``ParallelEnv`` workers and is seeded by :meth:`set_seed`.
-        **task_kwargs: forwarded to the task class (``obs_mode``, ``reward``,
-            ``image_size``, ``extra_obs``, ``terminate_on_success``...).
+        domain_randomization: a `DomainRandomizationConfig` to re-sample colours, lights,
+            camera pose and dynamics before every reset (Zhu et al. App. B); it runs in the
+            process that owns the model, so it works in `ParallelEnv` workers and is seeded
+            by `set_seed`.
+        curriculum: a [`DemoCurriculumReset`][manipagents.envs.curriculum.DemoCurriculumReset]
+            for this task: plain resets start from its demonstration states (see
+            `set_reset_states`). Passed here it reaches `ParallelEnv` workers with the
+            env-creating function.
+        **task_kwargs: forwarded to the task class (`obs_mode`, `reward`, `image_size`,
+            `extra_obs`, `terminate_on_success`...).
 
-    ``reset(state=s)`` starts from the flat simulator state ``s``. After
-    :meth:`set_reset_states`, plain resets start from stored states (the demonstration
-    curriculum of Zhu et al. Sec. III-B2).
+    `reset(state=s)` starts from the flat simulator state `s` (`[state_size]`, or
+    `[num_envs, state_size]` for a batch); `reset(list_of_kwargs=[{"state": s_i}, ...])`
+    gives one state per task, as for `SerialEnv`. A `"_reset"` mask in the input resets
+    only the tasks it marks.
+
+    Every step writes the outputs of all tasks into preallocated arrays and wraps copies
+    of them in TensorDicts built level by level (no nested dict conversion, one tensor per
+    key rather than one per task or per scalar, already on the env's device).
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -66,135 +84,261 @@ class ManipulationTorchEnv(EnvBase):
         >>> td = env.rollout(3)
         >>> td["next", "observation", "object"].shape
         torch.Size([3, 10])
+        >>> batch = ManipulationTorchEnv("Lift", num_envs=4)
+        >>> batch.rollout(3)["next", "reward"].shape
+        torch.Size([4, 3, 1])
     """
 
     def __init__(
         self,
         task: str,
         *,
+        num_envs: int | None = None,
         device: str | torch.device = "cpu",
         domain_randomization: DomainRandomizationConfig | None = None,
+        curriculum: DemoCurriculumReset | None = None,
         **task_kwargs: Any,
     ) -> None:
-        super().__init__(device=device, batch_size=torch.Size([]))
+        if num_envs is not None and num_envs < 1:
+            raise ValueError(f"num_envs must be None (one unbatched task) or at least 1, got {num_envs}")
+        batch_size = torch.Size([] if num_envs is None else [num_envs])
+        super().__init__(device=device, batch_size=batch_size)
         self.task_name = resolve_task(task)
         self.task_kwargs = dict(task_kwargs)
-        self._env: ManipulationEnv = TASKS[self.task_name](**task_kwargs)
-        self._randomizer = (
-            None
-            if domain_randomization is None
-            else DomainRandomizer(self._env.model, self._env.data, domain_randomization)
-        )
-        self._keys = {name: _obs_key(name) for name in self._env.observation_space}
+        self._tasks: list[ManipulationEnv] = [
+            TASKS[self.task_name](**task_kwargs) for _ in range(num_envs or 1)
+        ]
+        # numpy index of each task's row in the output arrays (the whole array when unbatched)
+        self._rows: list[Any] = [()] if num_envs is None else list(range(num_envs))
+        self._randomizers = [
+            None if domain_randomization is None
+            else DomainRandomizer(t.model, t.data, domain_randomization)
+            for t in self._tasks
+        ]
+        self._keys = {name: _obs_key(name) for name in self._tasks[0].observation_space}
         self._reset_clusters: list[np.ndarray] = []
         self._random_reset_prob = 1.0
-        self._curriculum_rng = np.random.default_rng()
+        self._curriculum_rngs = [np.random.default_rng() for _ in self._tasks]
         self._make_specs()
+        self._make_buffers()
+        if curriculum is not None:
+            if curriculum.task != self.task_name:
+                raise ValueError(
+                    f"the curriculum holds {curriculum.task} states but this env runs "
+                    f"{self.task_name}; build the curriculum from {self.task_name} demonstrations"
+                )
+            self.set_reset_states(list(curriculum.clusters.values()), curriculum.eps)
 
     @property
     def task(self) -> ManipulationEnv:
-        """The wrapped gymnasium task."""
-        return self._env
+        """The wrapped gymnasium task (unbatched envs; see `tasks` for a batch)."""
+        if self.batch_size:
+            raise RuntimeError(
+                f"this env holds {len(self._tasks)} tasks (num_envs={len(self._tasks)}): "
+                "use env.tasks[i]"
+            )
+        return self._tasks[0]
+
+    @property
+    def tasks(self) -> tuple[ManipulationEnv, ...]:
+        """The wrapped gymnasium tasks, one per batch row."""
+        return tuple(self._tasks)
 
     def _make_specs(self) -> None:
-        obs = Composite(shape=())
-        for name, space in self._env.observation_space.items():
-            dtype = torch.uint8 if space.dtype == np.uint8 else torch.float32
-            if dtype is torch.uint8:
-                spec = Bounded(0, 255, shape=space.shape, dtype=torch.uint8, device=self.device)
+        b = tuple(self.batch_size)
+        template = self._tasks[0]
+        obs = Composite(shape=b)
+        for name, space in template.observation_space.items():
+            if space.dtype == np.uint8:
+                spec = Bounded(0, 255, shape=b + space.shape, dtype=torch.uint8, device=self.device)
             else:
-                spec = Unbounded(shape=space.shape, dtype=dtype, device=self.device)
+                spec = Unbounded(shape=b + space.shape, dtype=torch.float32, device=self.device)
             obs[self._keys[name]] = spec
-        n_stages = self._env.stages.num_stages
+        n_stages = template.stages.num_stages
+        flag = functools.partial(Categorical, 2, shape=b + (1,), dtype=torch.bool, device=self.device)
         self.observation_spec = Composite(
             observation=obs["observation"],
-            state=Unbounded(shape=(self._env.state_size,), dtype=torch.float64, device=self.device),
-            success=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            stage=Bounded(0, n_stages - 1, shape=(1,), dtype=torch.int64, device=self.device),
-            shape=(),
+            state=Unbounded(shape=b + (template.state_size,), dtype=torch.float64, device=self.device),
+            success=flag(),
+            stage=Bounded(0, n_stages - 1, shape=b + (1,), dtype=torch.int64, device=self.device),
+            shape=b,
         )
-        self.action_spec = Bounded(-1.0, 1.0, shape=(7,), dtype=torch.float32, device=self.device)
-        self.reward_spec = Unbounded(shape=(1,), dtype=torch.float32, device=self.device)
-        self.done_spec = Composite(
-            done=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            terminated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            truncated=Categorical(2, shape=(1,), dtype=torch.bool, device=self.device),
-            shape=(),
-        )
+        self.action_spec = Bounded(-1.0, 1.0, shape=b + (7,), dtype=torch.float32, device=self.device)
+        self.reward_spec = Unbounded(shape=b + (1,), dtype=torch.float32, device=self.device)
+        self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=b)
 
-    def _output(self, obs: dict[str, np.ndarray], info: dict[str, Any]) -> dict[str, Any]:
-        out: dict[str, Any] = {"observation": {}}
+    def _make_buffers(self) -> None:
+        """Arrays the tasks write their outputs into, one row per task."""
+        b = tuple(self.batch_size)
+        template = self._tasks[0]
+        self._obs = {
+            name: np.zeros(b + space.shape, dtype=space.dtype)
+            for name, space in template.observation_space.items()
+        }
+        self._state = np.zeros(b + (template.state_size,))
+        self._success = np.zeros(b + (1,), dtype=bool)
+        self._stage = np.zeros(b + (1,), dtype=np.int64)
+        self._reward = np.zeros(b + (1,), dtype=np.float32)
+        self._terminated = np.zeros(b + (1,), dtype=bool)
+        self._truncated = np.zeros(b + (1,), dtype=bool)
+        self._not_done = np.zeros(b + (1,), dtype=bool)
+        self._groups: dict[tuple[str, ...], list[tuple[str, str]]] = {}
+        for name, key in self._keys.items():
+            self._groups.setdefault(key[1:-1], []).append((key[-1], name))
+
+    def _write(self, row: Any, task: ManipulationEnv, obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
         for name, value in obs.items():
-            key = self._keys[name]
-            node = out["observation"]
-            for part in key[1:-1]:
-                node = node.setdefault(part, {})
-            node[key[-1]] = torch.from_numpy(value)
-        out["state"] = torch.from_numpy(self._env.get_state())
-        out["success"] = torch.tensor([info["success"]])
-        out["stage"] = torch.tensor([info["stage"]], dtype=torch.int64)
-        return out
+            self._obs[name][row] = value
+        self._state[row] = task.get_state()
+        self._success[row] = info["success"]
+        self._stage[row] = info["stage"]
+
+    def _emit(
+        self, terminated: np.ndarray, truncated: np.ndarray, reward: np.ndarray | None = None
+    ) -> TensorDictBase:
+        """One TensorDict holding copies of the output arrays (built level by level)."""
+        b, cpu = self.batch_size, _CPU
+
+        def tensor(array: np.ndarray) -> torch.Tensor:
+            return torch.from_numpy(array.copy())
+
+        images = self._groups.get(("images",))
+        observation = {leaf: tensor(self._obs[name]) for leaf, name in self._groups[()]}
+        if images:
+            observation["images"] = TensorDict(
+                {leaf: tensor(self._obs[name]) for leaf, name in images}, batch_size=b, device=cpu
+            )
+        out = {
+            "observation": TensorDict(observation, batch_size=b, device=cpu),
+            "state": tensor(self._state),
+            "success": tensor(self._success),
+            "stage": tensor(self._stage),
+            "terminated": tensor(terminated),
+            "truncated": tensor(truncated),
+            "done": torch.from_numpy(terminated | truncated),
+        }
+        if reward is not None:
+            out["reward"] = tensor(reward)
+        # a TensorDict without a device would be cast leaf by leaf when EnvBase.step
+        # nests it under "next" of the (device-bound) input
+        td = TensorDict(out, batch_size=b, device=cpu)
+        return td if self.device == cpu else td.to(self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict.get("action").detach().cpu().numpy()
-        obs, reward, terminated, truncated, info = self._env.step(action)
-        out = self._output(obs, info)
-        out["reward"] = torch.tensor([reward], dtype=torch.float32)
-        out["terminated"] = torch.tensor([terminated])
-        out["truncated"] = torch.tensor([truncated])
-        out["done"] = torch.tensor([terminated or truncated])
-        return self._tensordict(out)
-
-    def _tensordict(self, out: dict[str, Any]) -> TensorDictBase:
-        # the tensors are built on the CPU: only a non-CPU env pays for a device transfer
-        if self.device is None or self.device.type == "cpu":
-            return TensorDict(out, batch_size=())
-        return TensorDict(out, batch_size=()).to(self.device)
+        actions = tensordict.get("action").detach().cpu().numpy()
+        for row, task in zip(self._rows, self._tasks):
+            obs, reward, terminated, truncated, info = task.step(actions[row])
+            self._write(row, task, obs, info)
+            self._reward[row] = reward
+            self._terminated[row] = terminated
+            self._truncated[row] = truncated
+        return self._emit(self._terminated, self._truncated, self._reward)
 
     def _reset(
-        self, tensordict: TensorDictBase | None = None, *, state: Any = None, **kwargs: Any
+        self,
+        tensordict: TensorDictBase | None = None,
+        *,
+        state: Any = None,
+        list_of_kwargs: Sequence[dict[str, Any]] | None = None,
+        **kwargs: Any,
     ) -> TensorDictBase:
-        rng = self._curriculum_rng
-        if state is None and self._reset_clusters and rng.random() >= self._random_reset_prob:
-            cluster = self._reset_clusters[rng.integers(len(self._reset_clusters))]
-            state = cluster[rng.integers(len(cluster))]
-        options = None if state is None else {"state": _as_numpy(state)}
-        if self._randomizer is not None:
-            self._randomizer.randomize()
-        obs, info = self._env.reset(options=options)
-        out = self._output(obs, info)
-        false = torch.zeros(1, dtype=torch.bool)
-        out.update(done=false, terminated=false.clone(), truncated=false.clone())
-        return self._tensordict(out)
+        if kwargs:
+            raise TypeError(f"reset got unexpected keyword arguments {sorted(kwargs)}; it takes state=")
+        states = self._requested_states(state, list_of_kwargs)
+        mask = None if tensordict is None or not self.batch_size else tensordict.get("_reset", None)
+        rows = range(len(self._tasks)) if mask is None else mask.reshape(-1).nonzero().flatten().tolist()
+        for i in rows:
+            start = states[i] if states[i] is not None else self._curriculum_state(i)
+            if self._randomizers[i] is not None:
+                self._randomizers[i].randomize()
+            task = self._tasks[i]
+            obs, info = task.reset(options=None if start is None else {"state": start})
+            self._write(self._rows[i], task, obs, info)
+        return self._emit(self._not_done, self._not_done)
+
+    def _requested_states(
+        self, state: Any, list_of_kwargs: Sequence[dict[str, Any]] | None
+    ) -> list[np.ndarray | None]:
+        """The start state asked for each task (`None`: random or curriculum)."""
+        n = len(self._tasks)
+        if list_of_kwargs is not None:
+            if state is not None or len(list_of_kwargs) != n:
+                raise ValueError(
+                    f"list_of_kwargs must hold one dict per task ({n}) and replaces state=, "
+                    f"got {len(list_of_kwargs)} dicts"
+                )
+            return [None if kw.get("state") is None else _as_numpy(kw["state"]) for kw in list_of_kwargs]
+        if state is None:
+            return [None] * n
+        state = _as_numpy(state)
+        if not self.batch_size:
+            return [state]
+        if state.shape[:1] != (n,):
+            raise ValueError(
+                f"state for a batch of {n} {self.task_name} tasks must have shape "
+                f"({n}, state_size), got {state.shape}"
+            )
+        return list(state)
+
+    def _curriculum_state(self, i: int) -> np.ndarray | None:
+        """Zhu et al. Sec. III-B2: with probability eps a random start, else a stored state
+        of a uniformly chosen cluster (drawn from task `i`'s own generator)."""
+        rng = self._curriculum_rngs[i]
+        if not self._reset_clusters or rng.random() < self._random_reset_prob:
+            return None
+        cluster = self._reset_clusters[rng.integers(len(self._reset_clusters))]
+        return cluster[rng.integers(len(cluster))]
+
+    def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
+        """Seed task `i` with the seed `SerialEnv` gives its `i`-th sub-env; return the next seed."""
+        for i in range(len(self._tasks)):
+            self._seed_task(i, seed)
+            if seed is not None and not static_seed:
+                seed = seed_generator(seed)
+        return seed
 
     def _set_seed(self, seed: int | None) -> None:
-        self._env.reset(seed=seed)
-        self._curriculum_rng = np.random.default_rng(seed)
-        if self._randomizer is not None:
-            self._randomizer.seed(seed)
+        self.set_seed(seed)
+
+    def _seed_task(self, i: int, seed: int | None) -> None:
+        self._tasks[i].reset(seed=seed)
+        self._curriculum_rngs[i] = np.random.default_rng(seed)
+        if self._randomizers[i] is not None:
+            self._randomizers[i].seed(seed)
 
     def set_reset_states(
         self, clusters: Sequence[np.ndarray] | None, random_reset_prob: float = 0.0
     ) -> None:
-        """Start episodes from stored states: Zhu et al.'s demonstration curriculum.
+        """Start episodes from stored states: Zhu et al.'s demonstration curriculum (Sec. III-B2).
 
-        With probability ``random_reset_prob`` (their epsilon) an episode starts from the
+        With probability `random_reset_prob` (their epsilon) an episode starts from the
         task's random initial distribution; otherwise a cluster (e.g. the demonstration
         states of one task stage) is chosen uniformly and a state uniformly within it.
-        ``None`` restores random resets only.
+        Each task of a batch draws from its own generator, seeded by `set_seed`. `None`
+        restores random resets only.
         """
         if not 0.0 <= random_reset_prob <= 1.0:
             raise ValueError(f"random_reset_prob must be in [0, 1], got {random_reset_prob}")
+        size = self._tasks[0].state_size
         self._reset_clusters = [] if clusters is None else [
-            np.asarray(_as_numpy(c), dtype=np.float64).reshape(-1, self._env.state_size)
-            for c in clusters
+            np.asarray(_as_numpy(c), dtype=np.float64) for c in clusters
         ]
-        if any(len(c) == 0 for c in self._reset_clusters):
-            raise ValueError("every reset-state cluster needs at least one state")
+        for cluster in self._reset_clusters:
+            if cluster.ndim != 2 or cluster.shape[-1] != size:
+                shape = cluster.shape
+                self._reset_clusters = []
+                raise ValueError(
+                    f"reset states must have shape (n, {size}): the {self.task_name} simulator "
+                    f"state has {size} values, got states of shape {shape}"
+                )
+            if len(cluster) == 0:
+                self._reset_clusters = []
+                raise ValueError("every reset-state cluster needs at least one state")
         self._random_reset_prob = random_reset_prob if self._reset_clusters else 1.0
 
     def close(self, *, raise_if_closed: bool = True) -> None:
-        self._env.close()
+        for task in self._tasks:
+            task.close()
         super().close(raise_if_closed=raise_if_closed)
 
 
@@ -220,10 +364,13 @@ def make_env(
 ) -> TransformedEnv:
     """A TorchRL env for a tabletop task (or ``"jaco/<task>"``), batched when ``num_envs > 1``.
 
-    Wraps :class:`ManipulationTorchEnv` (``SerialEnv``, or ``ParallelEnv`` when
-    ``parallel=True``) with ``StepCounter(max_steps=horizon)`` and ``InitTracker``.
-    ``horizon`` defaults to robomimic Table 5 (400; 500 when ``dataset_type`` is an MH
-    type; Stack 500). Reset to stored states with :func:`reset_to_state`.
+    Wraps `ManipulationTorchEnv` through `wrap_env`: with `num_envs > 1` one batched
+    `ManipulationTorchEnv(num_envs=...)` steps the tasks in this process (equal, step for
+    step, to a `SerialEnv` of single tasks), or a `ParallelEnv` of single tasks when
+    `parallel=True`. ``horizon`` defaults to the horizon table
+    ([`default_horizon`][manipagents.envs.default_horizon]: robomimic Table 5, 400; 500 when
+    ``dataset_type`` is an MH type; Stack 500; Jaco 250). Reset to stored states with
+    `reset_to_state`.
 
     Examples:
         >>> env = make_env("Lift", num_envs=2, seed=0)
@@ -239,20 +386,43 @@ def make_env(
             parallel=parallel, image_size=image_size, device=device, **task_kwargs,
         )
     task = resolve_task(name)
-    if num_envs < 1:
-        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     create = functools.partial(
         ManipulationTorchEnv, task, device=device, obs_mode=obs_mode, reward=reward,
         image_size=image_size, **task_kwargs,
     )
+    horizon = default_horizon(task, dataset_type) if horizon is None else horizon
+    if num_envs > 1 and not parallel:
+        # one env steps the tasks in this process with batch size [num_envs]: the output of
+        # a SerialEnv of single tasks, without its per-sub-env TensorDict work
+        create, num_envs = functools.partial(create, num_envs=num_envs), 1
+    return wrap_env(create, num_envs, horizon=horizon, seed=seed, parallel=parallel, device=device)
+
+
+def wrap_env(
+    create: Callable[[], EnvBase],
+    num_envs: int = 1,
+    *,
+    horizon: int,
+    seed: int | None = None,
+    parallel: bool = False,
+    device: str | torch.device = "cpu",
+) -> TransformedEnv:
+    """The one wrapping of every task's env: `num_envs` copies of `create()` (one env, a
+    `SerialEnv`, or a `ParallelEnv` with `parallel=True`), episodes cut at `horizon` steps
+    (`StepCounter`), episode starts marked (`InitTracker`), seeded when `seed` is given.
+
+    Examples:
+        >>> env = wrap_env(lambda: ManipulationTorchEnv("Lift"), 2, horizon=3, seed=0)
+        >>> env.rollout(5, break_when_any_done=False)["next", "truncated"][:, 2].all().item()
+        True
+    """
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be at least 1, got {num_envs}")
     if num_envs == 1:
         base: EnvBase = create()
-    elif parallel:
-        base = ParallelEnv(num_envs, create, device=device)
     else:
-        base = SerialEnv(num_envs, create, device=device)
-    horizon = default_horizon(task, dataset_type) if horizon is None else int(horizon)
-    env = TransformedEnv(base, Compose(StepCounter(max_steps=horizon), InitTracker()))
+        base = (ParallelEnv if parallel else SerialEnv)(num_envs, create, device=device)
+    env = TransformedEnv(base, Compose(StepCounter(max_steps=int(horizon)), InitTracker()))
     if seed is not None:
         env.set_seed(seed)
     return env

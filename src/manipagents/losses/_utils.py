@@ -1,16 +1,17 @@
-"""Helpers shared by the losses: masked reductions and per-sample regression terms."""
+"""Loss maths shared by the losses: masked reductions, regression terms, Bellman targets, transition keys."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import torch
 from tensordict.nn import ProbabilisticTensorDictSequential
-from tensordict.utils import NestedKey
+from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["TransitionKeys", "cosine_distance", "is_distributional", "masked_mean"]
+__all__ = ["TransitionKeys", "bellman_target", "cosine_distance", "is_distributional", "masked_mean", "transition_in_keys"]
 
 
 def masked_mean(value: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -56,3 +57,44 @@ class TransitionKeys:
     reward: NestedKey = "reward"
     terminated: NestedKey = "terminated"
     discount: NestedKey = "discount"
+
+
+def transition_in_keys(keys: TransitionKeys, observation_keys: Sequence[NestedKey]) -> list[NestedKey]:
+    """What a transition loss reads: the observations at `s` and under `"next"` at `s'`, the
+    action, and the next reward and termination flag (the optional discount is left out)."""
+    observations = list(dict.fromkeys(unravel_key(key) for key in observation_keys))
+    nested = [("next", *((key,) if isinstance(key, str) else key)) for key in observations]
+    return [*observations, unravel_key(keys.action), *nested, unravel_key(("next", keys.reward)), unravel_key(("next", keys.terminated))]
+
+
+def bellman_target(
+    reward: torch.Tensor,
+    terminated: torch.Tensor,
+    next_value: torch.Tensor,
+    discount: torch.Tensor | float,
+    *,
+    infinite_horizon: bool = False,
+) -> torch.Tensor:
+    """`y = r + (1 - terminated) * discount * V(s')` (all `[..., 1]`).
+
+    `discount` is `gamma` or, for n-step returns, the per-sample `gamma ** n` (with `r`
+    the discounted n-step reward sum). `infinite_horizon=True` treats a terminal state as
+    absorbing with its reward repeated forever: the terminal reward becomes
+    `r / (1 - discount)` (robomimic `BCQ.process_batch_for_training`).
+
+    Examples:
+        >>> import torch
+        >>> bellman_target(torch.tensor([[1.0]]), torch.tensor([[False]]), torch.tensor([[2.0]]), 0.5)
+        tensor([[2.]])
+    """
+    if not (reward.shape == terminated.shape == next_value.shape):
+        raise ValueError(
+            f"reward {tuple(reward.shape)}, terminated {tuple(terminated.shape)} and next value "
+            f"{tuple(next_value.shape)} must have the same shape [..., 1]"
+        )
+    if isinstance(discount, torch.Tensor) and discount.shape != reward.shape:
+        raise ValueError(f"discount {tuple(discount.shape)} must have the reward's shape {tuple(reward.shape)}")
+    terminated = terminated.bool()
+    if infinite_horizon:
+        reward = torch.where(terminated, reward / (1.0 - discount), reward)
+    return reward + (~terminated).to(reward.dtype) * discount * next_value

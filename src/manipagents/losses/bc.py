@@ -140,7 +140,9 @@ class BCLoss(LossModule):
     def _per_sample_terms(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """The per-sample loss (batch shape) and the per-sample diagnostics."""
         key = self.tensor_keys.action
-        target = tensordict.get(key)
+        target = tensordict.get(key, None)
+        if target is None:
+            raise KeyError(f"{type(self).__name__} needs the demonstrated action at {key!r}; found {sorted(map(str, tensordict.keys()))}")
         if self.loss_function == "nll":
             log_prob = self.actor_network.get_dist(tensordict).log_prob(target)
             return -log_prob, {"log_likelihood": log_prob}

@@ -100,7 +100,7 @@ class BCRNNLoss(BCLoss):
             )
         tensordict = tensordict.copy()
         if "is_init" not in tensordict.keys():
-            device = tensordict.get(self.tensor_keys.action).device
+            device = tensordict.device or next(iter(tensordict.values(True, True))).device
             is_init = torch.zeros(*tensordict.shape, 1, dtype=torch.bool, device=device)
             is_init[..., 0, :] = True
             tensordict.set("is_init", is_init)

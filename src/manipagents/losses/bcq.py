@@ -8,8 +8,8 @@ from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
-from manipagents.losses._utils import TransitionKeys
-from manipagents.modules.critics import PerturbationActor, PolicySampler, QEnsemble, bellman_target, evaluation_mode
+from manipagents.losses._utils import TransitionKeys, bellman_target, transition_in_keys
+from manipagents.modules.critics import PerturbationActor, PolicySampler, QEnsemble, evaluation_mode
 from manipagents.modules.vae import VAE
 
 __all__ = ["BCQLoss"]
@@ -133,6 +133,21 @@ class BCQLoss(LossModule):
         self.gamma = gamma
         self.infinite_horizon = infinite_horizon
         self.loss_function = loss_function
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The batch entries read: observations, action, and under `"next"` observations, reward, terminated."""
+        networks = [self.action_sampler, self.qvalue_network, *([self.actor_network] if self.has_actor else [])]
+        return transition_in_keys(self.tensor_keys, [key for network in networks for key in network.in_keys])
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The loss terms and diagnostics returned."""
+        sampler = ["reconstruction_loss", "kl_loss", "encoder_variance"] if isinstance(self.action_sampler, VAE) else []
+        return ["loss_action_sampler", "loss_qvalue", *(["loss_actor"] if self.has_actor else []), *sampler, "q_target", "q_pred"]
 
     def _get(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         value = tensordict.get(key, None)

@@ -3,110 +3,22 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
-from typing import Any
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
-from tensordict.nn import InteractionType, TensorDictModule, TensorDictModuleBase, TensorDictSequential
+from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
-from torchrl.data import Bounded
 from torchrl.envs.utils import ExplorationType, set_exploration_type
-from torchrl.modules import ProbabilisticActor, TanhNormal
+from torchrl.modules import ProbabilisticActor
 from torchrl.modules.distributions.utils import rsample_and_log_prob
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
-from manipagents.losses._utils import TransitionKeys
-from manipagents.modules.critics import QEnsemble, bellman_target, evaluation_mode
-from manipagents.modules.encoders import ObservationEncoder
-from manipagents.modules.heads import _mlp
+from manipagents.losses._utils import TransitionKeys, bellman_target, transition_in_keys
+from manipagents.modules.critics import QEnsemble, evaluation_mode
 
-__all__ = ["CQLLoss", "CQLPolicy", "TanhGaussianHead", "make_tanh_gaussian_actor"]
-
-
-class TanhGaussianHead(nn.Module):
-    """``features → (loc, scale)`` of a tanh-Gaussian (robomimic ``GaussianActorNetwork``, CQL settings).
-
-    ``loc`` is clamped to ``mean_limits`` (-9, 9); ``scale = exp(raw).clamp(*std_limits)``
-    with ``std_limits`` (0.007, 7.5); the output layer is initialised uniformly in
-    ``[-init_last_layer, init_last_layer]`` (0.001).
-    """
-
-    def __init__(
-        self,
-        in_features: int,
-        action_dim: int,
-        hidden_dims: Sequence[int] = (300, 400),
-        *,
-        mean_limits: tuple[float, float] = (-9.0, 9.0),
-        std_limits: tuple[float, float] = (0.007, 7.5),
-        init_last_layer: float = 1e-3,
-    ) -> None:
-        super().__init__()
-        self.mlp = _mlp(in_features, 2 * action_dim, hidden_dims)
-        last = self.mlp[-1]
-        nn.init.uniform_(last.weight, -init_last_layer, init_last_layer)
-        nn.init.uniform_(last.bias, -init_last_layer, init_last_layer)
-        self.action_dim = action_dim
-        self.mean_limits = mean_limits
-        self.std_limits = std_limits
-
-    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        loc, log_scale = self.mlp(features).split(self.action_dim, dim=-1)
-        return loc.clamp(*self.mean_limits), log_scale.exp().clamp(*self.std_limits)
-
-
-def make_tanh_gaussian_actor(
-    obs_shapes: Mapping[NestedKey, Sequence[int]],
-    action_dim: int,
-    hidden_dims: Sequence[int] = (300, 400),
-    *,
-    action_key: NestedKey = "action",
-    **encoder_kwargs: Any,
-) -> ProbabilisticActor:
-    """CQL's actor (Tables 14, 15: MLP (300, 400)): ObservationEncoder → :class:`TanhGaussianHead` → TanhNormal.
-
-    Samples by default; ``CQLPolicy(actor)`` acts with ``tanh(loc)``.
-
-    Examples:
-        >>> import torch
-        >>> from tensordict import TensorDict
-        >>> actor = make_tanh_gaussian_actor({("observation", "state"): (3,)}, 2, hidden_dims=(16,))
-        >>> td = TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])
-        >>> actor(td)["action"].shape
-        torch.Size([4, 2])
-    """
-    encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
-    head = TanhGaussianHead(encoder.out_dim, action_dim, hidden_dims)
-    module = TensorDictSequential(
-        TensorDictModule(encoder, in_keys=list(encoder.in_keys), out_keys=["embedding"]),
-        TensorDictModule(head, in_keys=["embedding"], out_keys=["loc", "scale"]),
-    )
-    return ProbabilisticActor(
-        module,
-        in_keys=["loc", "scale"],
-        out_keys=[action_key],
-        spec=Bounded(-1.0, 1.0, shape=(action_dim,)),
-        distribution_class=TanhNormal,
-        default_interaction_type=InteractionType.RANDOM,
-    )
-
-
-class CQLPolicy(TensorDictModuleBase):
-    """CQL rollout policy: the actor's deterministic action (``tanh(loc)`` for a tanh-Gaussian), no gradients."""
-
-    def __init__(self, actor: TensorDictModuleBase) -> None:
-        super().__init__()
-        self.actor = actor
-        self.in_keys = list(actor.in_keys)
-        self.out_keys = list(actor.out_keys)
-
-    @torch.no_grad()
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        with set_exploration_type(ExplorationType.DETERMINISTIC):
-            return self.actor(tensordict)
+__all__ = ["CQLLoss"]
 
 
 class CQLLoss(LossModule):
@@ -146,8 +58,10 @@ class CQLLoss(LossModule):
     ``cql_weight``, ``tau = 0`` and there is no ``loss_alpha_prime``. Target critics
     follow ``SoftUpdate(loss, tau=5e-3)`` and are evaluated in ``eval()`` mode
     (robomimic). Batch size 1024 low-dim, 8 image (Tables 14, 15). The rollout policy is
-    :class:`CQLPolicy`. Bootstrapping, n-step discounts and ``infinite_horizon`` are
-    handled as in :class:`~manipagents.losses.bcq.BCQLoss`.
+    [`CQLPolicy`][manipagents.modules.CQLPolicy]. Bootstrapping, n-step discounts and
+    `infinite_horizon` are handled as in [`BCQLoss`][manipagents.losses.BCQLoss]. Each term
+    has its own method: `actor_loss`, `alpha_loss`, `qvalue_loss` and `alpha_prime_loss`
+    (as TorchRL's `CQLLoss`); `in_keys` / `out_keys` list what the loss reads and returns.
 
     Unlike TorchRL 0.14.1's ``CQLLoss``, the log-sum-exp runs over the ``3M`` actions of
     a state (not over 3 values per sampled action), the ``pi(.|s')`` actions are scored
@@ -155,8 +69,8 @@ class CQLLoss(LossModule):
     ``loss_alpha_prime`` does not reach the critics.
 
     Args:
-        actor_network: stochastic actor with ``get_dist(td)`` (tanh-Gaussian:
-            :func:`make_tanh_gaussian_actor`).
+        actor_network: stochastic actor with `get_dist(td)` (tanh-Gaussian:
+            [`make_tanh_gaussian_actor`][manipagents.modules.make_tanh_gaussian_actor]).
         qvalue_network: the critic ensemble.
         gamma: discount (0.99) when the batch has no ``("next", "discount")``.
         num_random: ``M``, actions per proposal distribution (10).
@@ -176,7 +90,7 @@ class CQLLoss(LossModule):
         >>> import torch
         >>> from tensordict import TensorDict
         >>> from torchrl.objectives import SoftUpdate
-        >>> from manipagents.modules.critics import make_qvalue_ensemble
+        >>> from manipagents.modules import make_qvalue_ensemble, make_tanh_gaussian_actor
         >>> shapes = {("observation", "state"): (3,)}
         >>> loss = CQLLoss(make_tanh_gaussian_actor(shapes, 2, hidden_dims=(16,)),
         ...                make_qvalue_ensemble(shapes, 2, hidden_dims=(16,)))
@@ -246,6 +160,21 @@ class CQLLoss(LossModule):
         self.infinite_horizon = infinite_horizon
         self.loss_function = loss_function
 
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """The batch entries read: observations, action, and under `"next"` observations, reward, terminated."""
+        observations = [*self.actor_network.in_keys, *self.qvalue_network.in_keys]
+        return transition_in_keys(self.tensor_keys, observations)
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The loss terms and diagnostics returned."""
+        terms = ["loss_actor", "loss_qvalue", "loss_alpha", *(["loss_alpha_prime"] if self.with_lagrange else [])]
+        return [*terms, "alpha", "alpha_prime", "entropy", "conservative_term", "q_data", "q_target"]
+
     def _get(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
         value = tensordict.get(key, None)
         if value is None:
@@ -295,64 +224,96 @@ class CQLLoss(LossModule):
         logsumexp = torch.logsumexp(q_proposals.squeeze(-1) - log_densities, dim=-1)
         return self.min_q_weight * (logsumexp.flatten(1).mean(1) - q_data.flatten(1).mean(1))
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDict:
-        action = self._get(tensordict, self.tensor_keys.action)
-        next_td = self._get(tensordict, "next")
-        action_dim = action.shape[-1]
-        target_entropy = -float(action_dim) if self.target_entropy == "auto" else float(self.target_entropy)
+    def target_entropy_value(self, action_dim: int) -> float:
+        """``H_target``: ``-|A|`` for ``target_entropy="auto"``."""
+        return -float(action_dim) if self.target_entropy == "auto" else float(self.target_entropy)
+
+    def actor_loss(
+        self, tensordict: TensorDictBase, current: torch.distributions.Distribution
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """``loss_actor`` and ``log pi(a~|s)`` of its reparameterised sample ``a~ ~ pi(.|s)``.
+
+        The critics are evaluated with detached parameters; during the first
+        ``bc_start_steps`` training calls ``min_j Q_j`` is replaced by ``log pi(a|s)`` of the
+        dataset action.
+        """
         alpha = self.log_alpha.detach().exp()
-
-        current = self._distribution(tensordict)
-        with torch.no_grad():
-            following = self._distribution(next_td)
-
-        # actor and entropy weight
         sampled, log_prob = rsample_and_log_prob(current)
         if self.training and self.num_updates < self.bc_start_steps:
-            baseline = current.log_prob(action)
+            baseline = current.log_prob(self._get(tensordict, self.tensor_keys.action))
         else:
             detached = self.qvalue_network_params.detach()
             baseline = self.qvalue_network(tensordict, sampled, params=detached).min(0).values.squeeze(-1)
-        loss_actor = (alpha * log_prob - baseline).mean()
-        loss_alpha = -(self.log_alpha * (log_prob.detach() + target_entropy)).mean()
+        return (alpha * log_prob - baseline).mean(), log_prob
 
-        # critics: TD regression towards the (deterministic) backup
-        with torch.no_grad():
-            next_action, next_log_prob = rsample_and_log_prob(following)
-            with evaluation_mode(self.qvalue_network):
-                next_value = self.qvalue_network(next_td, next_action, params=self.target_qvalue_network_params)
-            next_value = next_value.min(0).values
-            if not self.deterministic_backup:
-                next_value = next_value - alpha * next_log_prob.unsqueeze(-1)
-            target = bellman_target(
-                self._get(tensordict, ("next", self.tensor_keys.reward)),
-                self._get(tensordict, ("next", self.tensor_keys.terminated)),
-                next_value,
-                tensordict.get(("next", self.tensor_keys.discount), self.gamma),
-                infinite_horizon=self.infinite_horizon,
-            )
+    def alpha_loss(self, log_prob: torch.Tensor, action_dim: int) -> torch.Tensor:
+        """``loss_alpha = -mean(log alpha * (log pi(a~|s) + H_target).detach())``."""
+        return -(self.log_alpha * (log_prob.detach() + self.target_entropy_value(action_dim))).mean()
+
+    @torch.no_grad()
+    def target_value(self, tensordict: TensorDictBase, following: torch.distributions.Distribution) -> torch.Tensor:
+        """``y = r + (1 - d) gamma min_j Q'_j(s', a')``, ``a' ~ pi(.|s')`` (``- alpha log pi(a'|s')`` inside
+        the min without the deterministic backup), ``[*B, 1]``."""
+        next_td = self._get(tensordict, "next")
+        next_action, next_log_prob = rsample_and_log_prob(following)
+        with evaluation_mode(self.qvalue_network):
+            next_value = self.qvalue_network(next_td, next_action, params=self.target_qvalue_network_params)
+        next_value = next_value.min(0).values
+        if not self.deterministic_backup:
+            next_value = next_value - self.log_alpha.exp() * next_log_prob.unsqueeze(-1)
+        return bellman_target(
+            self._get(tensordict, ("next", self.tensor_keys.reward)),
+            self._get(tensordict, ("next", self.tensor_keys.terminated)),
+            next_value,
+            tensordict.get(("next", self.tensor_keys.discount), self.gamma),
+            infinite_horizon=self.infinite_horizon,
+        )
+
+    def qvalue_loss(
+        self,
+        tensordict: TensorDictBase,
+        current: torch.distributions.Distribution,
+        following: torch.distributions.Distribution,
+    ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
+        """``loss_qvalue``, the conservative terms ``C_j`` ``[N]`` and the critics' diagnostics."""
+        action = self._get(tensordict, self.tensor_keys.action)
+        target = self.target_value(tensordict, following)
         proposals, log_densities = self._proposal_actions(current, following, action)
         q_all = self.qvalue_network(tensordict, torch.cat([action.unsqueeze(-2), proposals], dim=-2))
         q_data, q_proposals = q_all[..., 0, :], q_all[..., 1:, :]
         td_loss = distance_loss(q_data, target.expand_as(q_data), self.loss_function).flatten(1).mean(1)
         conservative = self.conservative_term(q_proposals, log_densities, q_data)
-        threshold = self.lagrange_threshold if self.with_lagrange else 0.0
-        alpha_prime = self.alpha_prime
-        loss_qvalue = (td_loss + alpha_prime.detach() * (conservative - threshold)).sum()
+        loss = (td_loss + self.alpha_prime.detach() * (conservative - self.threshold)).sum()
+        info = {"conservative_term": conservative.detach().mean(), "q_data": q_data.detach().mean(), "q_target": target.mean()}
+        return loss, conservative, info
 
+    def alpha_prime_loss(self, conservative: torch.Tensor) -> torch.Tensor:
+        """``loss_alpha_prime = -alpha' * mean_j(C_j.detach() - tau)`` (Lagrange only)."""
+        return -(self.alpha_prime * (conservative.detach() - self.threshold)).mean()
+
+    @property
+    def threshold(self) -> float:
+        """``tau`` of the Lagrange dual (0 without it)."""
+        return self.lagrange_threshold if self.with_lagrange else 0.0
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        action_dim = self._get(tensordict, self.tensor_keys.action).shape[-1]
+        current = self._distribution(tensordict)
+        with torch.no_grad():
+            following = self._distribution(self._get(tensordict, "next"))
+        loss_actor, log_prob = self.actor_loss(tensordict, current)
+        loss_qvalue, conservative, qvalue_info = self.qvalue_loss(tensordict, current, following)
         out = {
             "loss_actor": loss_actor,
             "loss_qvalue": loss_qvalue,
-            "loss_alpha": loss_alpha,
-            "alpha": alpha,
-            "alpha_prime": alpha_prime.detach(),
+            "loss_alpha": self.alpha_loss(log_prob, action_dim),
+            "alpha": self.log_alpha.detach().exp(),
+            "alpha_prime": self.alpha_prime.detach(),
             "entropy": -log_prob.detach().mean(),
-            "conservative_term": conservative.detach().mean(),
-            "q_data": q_data.detach().mean(),
-            "q_target": target.mean(),
+            **qvalue_info,
         }
         if self.with_lagrange:
-            out["loss_alpha_prime"] = -(alpha_prime * (conservative.detach() - threshold)).mean()
+            out["loss_alpha_prime"] = self.alpha_prime_loss(conservative)
         if self.training:
             self.num_updates += 1
         return TensorDict(out, batch_size=[])

@@ -68,25 +68,25 @@ class HBCLoss(LossModule):
 
     Args:
         planner: the subgoal cVAE.
-        actor_network: a goal-conditioned recurrent actor reading ``("goal", *key)`` for
-            every subgoal entry, e.g. ``make_actor(obs_shapes, 7, head="deterministic",
-            mlp_dims=(), rnn={"hidden_size": 400}, goal_shapes=subgoal_shapes)``.
-        kl_weight: ``beta`` (5e-4).
-        mode: ``"separate"`` or ``"cascade"`` (see above).
-        loss_function, l1_weight, cos_weight: the actor's BC loss, as in
-            :class:`~manipagents.losses.BCLoss` (MSE for deterministic actors by default).
-        count_padding: average the actor loss over padded window steps too (robomimic).
+        actor_loss: the actor's [`BCRNNLoss`][manipagents.losses.BCRNNLoss] over a
+            goal-conditioned recurrent actor reading `("goal", *key)` for every subgoal
+            entry, e.g. `BCRNNLoss(make_actor(obs_shapes, 7, head="deterministic",
+            mlp_dims=(), rnn={"hidden_size": 400}, goal_shapes=subgoal_shapes))` (its loss
+            function, weights and padding rule are the actor term's).
+        kl_weight: `beta` (5e-4).
+        mode: `"separate"` or `"cascade"` (see above).
 
     Examples:
         >>> import torch
         >>> from tensordict import TensorDict
+        >>> from manipagents.losses import BCRNNLoss
         >>> from manipagents.modules import make_actor
         >>> from manipagents.modules.hierarchical import SubgoalPlanner
         >>> shapes = {("observation", "pos"): (3,)}
         >>> planner = SubgoalPlanner(shapes, shapes, latent_dim=4, hidden_dims=(32,), num_modes=3)
         >>> actor = make_actor(shapes, 7, head="deterministic", mlp_dims=(), rnn={"hidden_size": 16},
         ...                    goal_shapes=shapes)
-        >>> loss = HBCLoss(planner, actor)
+        >>> loss = HBCLoss(planner, BCRNNLoss(actor))
         >>> batch = TensorDict({("observation", "pos"): torch.randn(4, 10, 3),
         ...                     ("goal", "observation", "pos"): torch.randn(4, 1, 3).expand(4, 10, 3),
         ...                     "action": torch.rand(4, 10, 7) * 2 - 1,
@@ -118,23 +118,18 @@ class HBCLoss(LossModule):
     def __init__(
         self,
         planner: SubgoalPlanner,
-        actor_network: TensorDictModuleBase,
+        actor_loss: BCRNNLoss,
         *,
         kl_weight: float = 5e-4,
         mode: Literal["separate", "cascade"] = "separate",
-        loss_function: Literal["nll", "l2", "l1", "smooth_l1"] | None = None,
-        l1_weight: float = 0.0,
-        cos_weight: float = 0.0,
-        count_padding: bool = False,
     ) -> None:
         super().__init__()
         if mode not in HBC_MODES:
             raise ValueError(f"unknown mode {mode!r}: expected one of {HBC_MODES}")
+        if not isinstance(actor_loss, BCRNNLoss):
+            raise TypeError(f"actor_loss must be a BCRNNLoss over the goal-conditioned actor, got {type(actor_loss).__name__}")
         self.planner = planner
-        self.actor_loss = BCRNNLoss(
-            actor_network, loss_function=loss_function, l1_weight=l1_weight, cos_weight=cos_weight,
-            count_padding=count_padding,
-        )
+        self.actor_loss = actor_loss
         self.kl_weight = kl_weight
         self.mode = mode
 
@@ -151,6 +146,12 @@ class HBCLoss(LossModule):
         keys = [*self.actor_loss.in_keys, *self.planner.in_keys]
         keys += [(self.tensor_keys.goal, *key) for key in self.planner.subgoal_keys]
         return list(dict.fromkeys(keys))
+
+    @property
+    def out_keys(self) -> list[str]:
+        """The loss terms and diagnostics returned."""
+        planner = [f"planner_{name}" for name in ("reconstruction_loss", "kl_loss", "encoder_variance")]
+        return ["loss_planner", *planner, *self.actor_loss.out_keys]
 
     def _check_window(self, tensordict: TensorDictBase) -> None:
         if tensordict.batch_dims < 2:

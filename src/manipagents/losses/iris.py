@@ -12,7 +12,10 @@ from __future__ import annotations
 from typing import Literal
 
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey, unravel_key
+
+from manipagents.data.keys import key_tuple
+from manipagents.losses.bc_rnn import BCRNNLoss
 
 from manipagents.losses.bcq import BCQLoss
 from manipagents.losses.hbc import HBCLoss
@@ -52,7 +55,7 @@ class IRISLoss(HBCLoss):
     :meth:`state_value` builds the subgoal scorer of the rollout policy.
 
     Args:
-        planner, actor_network, kl_weight, mode, loss_function, l1_weight, cos_weight, count_padding: as in :class:`HBCLoss`.
+        planner, actor_loss, kl_weight, mode: as in [`HBCLoss`][manipagents.losses.HBCLoss].
         value_loss: the BCQ loss of the value (VAE action sampler, 2 critics, optional
             perturbation actor) over the same observation entries as the subgoals.
 
@@ -61,7 +64,7 @@ class IRISLoss(HBCLoss):
         >>> from tensordict import TensorDict
         >>> from torchrl.objectives import SoftUpdate
         >>> from manipagents.modules import VAE, make_actor, make_qvalue_ensemble
-        >>> from manipagents.losses import BCQLoss
+        >>> from manipagents.losses import BCQLoss, BCRNNLoss
         >>> from manipagents.modules.hierarchical import SubgoalPlanner
         >>> shapes = {("observation", "pos"): (3,)}
         >>> planner = SubgoalPlanner(shapes, shapes, latent_dim=4, hidden_dims=(32,), num_modes=3)
@@ -69,7 +72,7 @@ class IRISLoss(HBCLoss):
         ...                    goal_shapes=shapes)
         >>> value = BCQLoss(VAE(2, shapes, latent_dim=4, encoder_dims=(16,), decoder_dims=(16,), output_squash="tanh"),
         ...                 make_qvalue_ensemble(shapes, 2, hidden_dims=(16,)), kl_weight=0.5)
-        >>> loss = IRISLoss(planner, actor, value)
+        >>> loss = IRISLoss(planner, BCRNNLoss(actor), value)
         >>> updater = SoftUpdate(loss.value_loss, tau=5e-4)
         >>> batch = TensorDict({("observation", "pos"): torch.randn(4, 10, 3),
         ...                     ("goal", "observation", "pos"): torch.randn(4, 1, 3).expand(4, 10, 3),
@@ -87,33 +90,37 @@ class IRISLoss(HBCLoss):
     def __init__(
         self,
         planner: SubgoalPlanner,
-        actor_network: TensorDictModuleBase,
+        actor_loss: BCRNNLoss,
         value_loss: BCQLoss,
         *,
         kl_weight: float = 5e-4,
         mode: Literal["separate", "cascade"] = "separate",
-        loss_function: Literal["nll", "l2", "l1", "smooth_l1"] | None = None,
-        l1_weight: float = 0.0,
-        cos_weight: float = 0.0,
-        count_padding: bool = False,
     ) -> None:
-        super().__init__(
-            planner, actor_network, kl_weight=kl_weight, mode=mode, loss_function=loss_function,
-            l1_weight=l1_weight, cos_weight=cos_weight, count_padding=count_padding,
-        )
+        super().__init__(planner, actor_loss, kl_weight=kl_weight, mode=mode)
         if not isinstance(value_loss, BCQLoss):
             raise TypeError(f"value_loss must be a BCQLoss, got {type(value_loss).__name__}")
         subgoal_keys = set(planner.subgoal_keys)
-        unread = [
-            key for key in value_loss.qvalue_network.in_keys
-            if (key if isinstance(key, tuple) else (key,)) not in subgoal_keys
-        ]
+        unread = [key for key in value_loss.qvalue_network.in_keys if key_tuple(key) not in subgoal_keys]
         if unread:
             raise ValueError(
                 f"the value reads {unread}, which subgoals do not hold ({planner.subgoal_keys}): "
                 "IRIS scores subgoals with it"
             )
         self.value_loss = value_loss
+
+    def _value_entries(self) -> list[NestedKey]:
+        keys = self.value_loss.tensor_keys
+        return [keys.action, unravel_key(("next", keys.reward)), unravel_key(("next", keys.terminated))]
+
+    @property
+    def in_keys(self) -> list[NestedKey]:
+        """HBC's entries plus the action, reward and terminated flag of the value's transitions."""
+        return list(dict.fromkeys([*super().in_keys, *self._value_entries()]))
+
+    @property
+    def out_keys(self) -> list[str]:
+        """HBC's terms and diagnostics plus the value's, renamed by `value_term`."""
+        return [*super().out_keys, *map(self.value_term, self.value_loss.out_keys)]
 
     def value_transitions(self, tensordict: TensorDictBase) -> TensorDictBase:
         """The ``[B]`` transitions the windows start with (see the class docstring)."""

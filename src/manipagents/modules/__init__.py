@@ -9,15 +9,30 @@ from manipagents.modules.critics import (
     PolicySampler,
     QEnsemble,
     QNetwork,
-    bellman_target,
     cat_broadcast,
     evaluation_mode,
     make_qvalue_ensemble,
 )
+from manipagents.modules.actor_critic import IMAGE_FEATURES_KEY, PRIVILEGED_STATE_KEY, EncodedMLP, GaussianPolicyHead, make_ppo_policy, make_privileged_value, make_state_value  # noqa: E501
 from manipagents.modules.crop import CropRandomizer, center_crop, crop_images, random_crop
+from manipagents.modules.discriminator import Discriminator
 from manipagents.modules.distributions import GMM
-from manipagents.modules.encoders import IMAGE_CORES, ObservationEncoder, ResNet18Conv, ShallowConv, VisualCore
-from manipagents.modules.heads import LOW_NOISE_STD, DeterministicHead, GaussianHead, GMMHead, set_low_noise_eval
+from manipagents.modules.encoders import (
+    IMAGE_CORES,
+    ObservationEncoder,
+    ResNet18Conv,
+    ShallowConv,
+    VisualCore,
+    encode_observation,
+)
+from manipagents.modules.heads import (
+    LOW_NOISE_STD,
+    DeterministicHead,
+    GaussianHead,
+    GMMHead,
+    make_mlp,
+    set_low_noise_eval,
+)
 from manipagents.modules.policies import (
     HEADS,
     DeterministicActor,
@@ -29,6 +44,7 @@ from manipagents.modules.policies import (
 from manipagents.modules.lstm import LSTM
 from manipagents.modules.recurrent import RECURRENT_KINDS, RecurrentCore
 from manipagents.modules.spatial_softmax import SpatialSoftmax
+from manipagents.modules.tanh_gaussian import CQLPolicy, TanhGaussianHead, make_tanh_gaussian_actor
 from manipagents.modules.vae import PRIORS, VAE
 from manipagents.modules.hierarchical import (
     BCQStateValue,
@@ -39,6 +55,13 @@ from manipagents.modules.hierarchical import (
 )
 
 __all__ = [
+    "IMAGE_FEATURES_KEY",
+    "PRIVILEGED_STATE_KEY",
+    "EncodedMLP",
+    "GaussianPolicyHead",
+    "make_ppo_policy",
+    "make_privileged_value",
+    "make_state_value",
     "BCQStateValue",
     "HierarchicalPolicy",
     "SubgoalPlanner",
@@ -46,9 +69,11 @@ __all__ = [
     "ValueGuidedPlanner",
     "ActionSampler",
     "ArgmaxQPolicy",
+    "CQLPolicy",
     "CropRandomizer",
     "DeterministicActor",
     "DeterministicHead",
+    "Discriminator",
     "GMM",
     "GMMHead",
     "GaussianHead",
@@ -69,16 +94,19 @@ __all__ = [
     "ShallowConv",
     "SpatialSoftmax",
     "StochasticActor",
+    "TanhGaussianHead",
     "VAE",
     "VisualCore",
-    "bellman_target",
     "cat_broadcast",
     "center_crop",
     "crop_images",
+    "encode_observation",
     "evaluation_mode",
     "is_recurrent",
     "make_actor",
+    "make_mlp",
     "make_qvalue_ensemble",
+    "make_tanh_gaussian_actor",
     "random_crop",
     "set_low_noise_eval",
     "set_recurrent_mode",

@@ -11,7 +11,6 @@
   sampler of robomimic Table 19).
 * :class:`ArgmaxQPolicy` — BCQ's rollout policy: sample candidates, optionally perturb
   them, act with the one of highest ``Q_1``.
-* :func:`bellman_target` — ``y = r + (1 - terminated) * discount * V(s')``.
 
 Observations are read from a TensorDict holding the encoder's keys (the batch itself
 for ``s``, ``batch["next"]`` for ``s'``). The action may carry extra sample dimensions
@@ -34,8 +33,8 @@ from torch import nn
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from torchrl.modules import set_recurrent_mode
 
-from manipagents.modules.encoders import ObservationEncoder
-from manipagents.modules.heads import _mlp, set_low_noise_eval
+from manipagents.modules.encoders import ObservationEncoder, encode_observation
+from manipagents.modules.heads import make_mlp, set_low_noise_eval
 from manipagents.modules.recurrent import RecurrentCore
 
 __all__ = [
@@ -45,7 +44,6 @@ __all__ = [
     "PolicySampler",
     "QEnsemble",
     "QNetwork",
-    "bellman_target",
     "cat_broadcast",
     "evaluation_mode",
     "make_qvalue_ensemble",
@@ -86,16 +84,6 @@ def evaluation_mode(*modules: nn.Module | None) -> Iterator[None]:
             module.train(mode)
 
 
-def _encode(encoder: ObservationEncoder, observation: TensorDictBase) -> torch.Tensor:
-    values = []
-    for key in encoder.in_keys:
-        value = observation.get(key, None)
-        if value is None:
-            raise KeyError(f"observation entry {key} is missing: expected keys {encoder.in_keys}")
-        values.append(value)
-    return encoder(*values)
-
-
 class QNetwork(nn.Module):
     """``Q(s, a) = MLP([phi(s), a])`` → ``[..., 1]`` (robomimic App. D.1: ReLU MLP, linear output).
 
@@ -124,7 +112,7 @@ class QNetwork(nn.Module):
         super().__init__()
         self.encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
         self.action_dim = action_dim
-        self.mlp = _mlp(self.encoder.out_dim + action_dim, 1, hidden_dims)
+        self.mlp = make_mlp(self.encoder.out_dim + action_dim, 1, hidden_dims)
 
     @property
     def in_keys(self) -> list[NestedKey]:
@@ -132,7 +120,7 @@ class QNetwork(nn.Module):
         return list(self.encoder.in_keys)
 
     def forward(self, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        return self.mlp(cat_broadcast(_encode(self.encoder, observation), action))
+        return self.mlp(cat_broadcast(encode_observation(self.encoder, observation), action))
 
 
 class QEnsemble(nn.Module):
@@ -258,7 +246,7 @@ class PerturbationActor(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = ObservationEncoder(obs_shapes, **encoder_kwargs)
-        self.mlp = _mlp(self.encoder.out_dim + action_dim, action_dim, hidden_dims)
+        self.mlp = make_mlp(self.encoder.out_dim + action_dim, action_dim, hidden_dims)
         self.scale = scale
 
     @property
@@ -266,7 +254,7 @@ class PerturbationActor(nn.Module):
         return list(self.encoder.in_keys)
 
     def forward(self, observation: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        perturbation = torch.tanh(self.mlp(cat_broadcast(_encode(self.encoder, observation), action)))
+        perturbation = torch.tanh(self.mlp(cat_broadcast(encode_observation(self.encoder, observation), action)))
         return (action + self.scale * perturbation).clamp(-1.0, 1.0)
 
 
@@ -398,31 +386,3 @@ class ArgmaxQPolicy(TensorDictModuleBase):
         best = values.argmax(dim=-2, keepdim=True).expand(*values.shape[:-2], 1, candidates.shape[-1])
         tensordict.set(self.out_keys[0], candidates.gather(-2, best).squeeze(-2))
         return tensordict
-
-
-def bellman_target(
-    reward: torch.Tensor,
-    terminated: torch.Tensor,
-    next_value: torch.Tensor,
-    discount: torch.Tensor | float,
-    *,
-    infinite_horizon: bool = False,
-) -> torch.Tensor:
-    """``y = r + (1 - terminated) * discount * V(s')`` (all ``[..., 1]``).
-
-    ``discount`` is ``gamma`` or, for n-step returns, the per-sample ``gamma ** n`` (with
-    ``r`` the discounted n-step reward sum). ``infinite_horizon=True`` treats a terminal
-    state as absorbing with its reward repeated forever: the terminal reward becomes
-    ``r / (1 - discount)`` (robomimic ``BCQ.process_batch_for_training``).
-    """
-    if not (reward.shape == terminated.shape == next_value.shape):
-        raise ValueError(
-            f"reward {tuple(reward.shape)}, terminated {tuple(terminated.shape)} and next value "
-            f"{tuple(next_value.shape)} must have the same shape [..., 1]"
-        )
-    if isinstance(discount, torch.Tensor) and discount.shape != reward.shape:
-        raise ValueError(f"discount {tuple(discount.shape)} must have the reward's shape {tuple(reward.shape)}")
-    terminated = terminated.bool()
-    if infinite_horizon:
-        reward = torch.where(terminated, reward / (1.0 - discount), reward)
-    return reward + (~terminated).to(reward.dtype) * discount * next_value

@@ -18,13 +18,14 @@ from collections.abc import Mapping, Sequence
 
 import torch
 import torchvision
+from tensordict import TensorDictBase
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 
 from manipagents.modules.crop import crop_images
 from manipagents.modules.spatial_softmax import SpatialSoftmax
 
-__all__ = ["ObservationEncoder", "ResNet18Conv", "ShallowConv", "VisualCore", "IMAGE_CORES"]
+__all__ = ["ObservationEncoder", "ResNet18Conv", "ShallowConv", "VisualCore", "IMAGE_CORES", "encode_observation"]
 
 IMAGE_CORES = ("resnet18", "shallow_conv")
 IMAGE_POOLS = ("spatial_softmax", "flatten")
@@ -212,3 +213,24 @@ class ObservationEncoder(nn.Module):
             images = images.float() / 255.0 if images.dtype == torch.uint8 else images.to(torch.float32)
             features.append(core(images).reshape(*lead, -1))
         return torch.cat(features, dim=-1)
+
+
+def encode_observation(encoder: ObservationEncoder, observation: TensorDictBase) -> torch.Tensor:
+    """``phi(s)``: ``encoder`` applied to its entries read from ``observation`` (a TensorDict).
+
+    Raises a `KeyError` naming the missing entry and the encoder's keys.
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> encoder = ObservationEncoder({("observation", "state"): (3,)})
+        >>> encode_observation(encoder, TensorDict({("observation", "state"): torch.zeros(4, 3)}, [4])).shape
+        torch.Size([4, 3])
+    """
+    values = []
+    for key in encoder.in_keys:
+        value = observation.get(key, None)
+        if value is None:
+            raise KeyError(f"observation entry {key} is missing: expected keys {encoder.in_keys}")
+        values.append(value)
+    return encoder(*values)

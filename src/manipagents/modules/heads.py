@@ -25,7 +25,7 @@ from torch import nn
 from torch.nn import functional as F
 from torchrl.modules import MLP
 
-__all__ = ["DeterministicHead", "GaussianHead", "GMMHead", "LOW_NOISE_STD", "set_low_noise_eval"]
+__all__ = ["DeterministicHead", "GaussianHead", "GMMHead", "LOW_NOISE_STD", "make_mlp", "set_low_noise_eval"]
 
 LOW_NOISE_STD = 1e-4
 
@@ -48,8 +48,14 @@ class ReLU(nn.ReLU):
         return torch.relu(x)
 
 
-def _mlp(in_features: int, out_features: int, hidden_dims: Sequence[int]) -> MLP:
-    """ReLU MLP with a linear output (robomimic App. D.1)."""
+def make_mlp(in_features: int, out_features: int, hidden_dims: Sequence[int]) -> MLP:
+    """ReLU MLP with a linear output (robomimic App. D.1), the trunk of every head, critic and VAE.
+
+    Examples:
+        >>> import torch
+        >>> make_mlp(5, 2, (8, 8))(torch.zeros(3, 5)).shape
+        torch.Size([3, 2])
+    """
     return MLP(
         in_features=in_features,
         out_features=out_features,
@@ -65,30 +71,54 @@ class DeterministicHead(nn.Module):
 
     def __init__(self, in_features: int, action_dim: int, hidden_dims: Sequence[int] = ()) -> None:
         super().__init__()
-        self.mlp = _mlp(in_features, action_dim, hidden_dims)
+        self.mlp = make_mlp(in_features, action_dim, hidden_dims)
 
     def forward(self, features: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.mlp(features))
 
 
 class _StochasticHead(nn.Module):
-    """Shared parametrisation of the Gaussian and GMM heads."""
+    """What the Gaussian and GMM heads share: low-noise evaluation (App. J)."""
 
-    def __init__(self, min_std: float, low_noise_eval: bool) -> None:
+    def __init__(self, low_noise_eval: bool) -> None:
         super().__init__()
-        if min_std < 0:
-            raise ValueError(f"min_std must be non-negative, got {min_std}")
-        self.min_std = min_std
         self.low_noise_eval = low_noise_eval
 
-    def _scale(self, raw: torch.Tensor) -> torch.Tensor:
-        if self.low_noise_eval and not self.training:
-            return torch.full_like(raw, LOW_NOISE_STD)
-        return F.softplus(raw) + self.min_std
+    @property
+    def low_noise(self) -> bool:
+        """Whether the scales are replaced by `LOW_NOISE_STD` now (`eval()` mode with `low_noise_eval`)."""
+        return self.low_noise_eval and not self.training
 
 
 class GaussianHead(_StochasticHead):
-    """``features → (loc, scale)`` of a diagonal Gaussian with tanh-squashed mean."""
+    """`features → (loc, scale)` of a diagonal Gaussian (robomimic `GaussianActorNetwork`, BC settings).
+
+    With `raw_loc, raw_scale` the MLP's outputs:
+
+    * `loc = tanh(clamp(raw_loc, *mean_limits))`;
+    * `scale = clamp(f(raw_scale), min_std, max_std)`, where `f` is `std_activation`:
+      `"softplus"` gives `softplus(raw) * init_std / softplus(0)` (so `init_std` at
+      `raw = 0`), `"exp"` gives `exp(raw)` (the MLP predicts `log sigma`) and `None` the raw
+      value; with `fixed_std=True` the scale is the constant `clamp(init_std, min_std,
+      max_std)` and the MLP predicts the mean only;
+    * in `eval()` with `low_noise_eval`, `scale = LOW_NOISE_STD` (robomimic samples the mean).
+
+    The defaults are robomimic 0.3.0's BC-Gaussian ones (`algo.gaussian`: `init_std`
+    0.1, `min_std` 0.01, upper limit 7.5, softplus). The floor is a clamp, not an offset
+    as in [`GMMHead`][manipagents.modules.GMMHead]. `init_last_fc_weight` initialises the
+    output layer's weights and biases uniformly in `[-w, w]` (robomimic's CQL actor uses
+    1e-3).
+
+    Examples:
+        >>> import torch
+        >>> head = GaussianHead(4, 2)
+        >>> with torch.no_grad():
+        ...     _ = head.mlp[-1].weight.zero_(), head.mlp[-1].bias.zero_()
+        >>> head(torch.randn(3, 4))[1]  # init_std where the raw scale is 0
+        tensor([[0.1000, 0.1000],
+                [0.1000, 0.1000],
+                [0.1000, 0.1000]])
+    """
 
     out_keys = ("loc", "scale")
 
@@ -98,16 +128,48 @@ class GaussianHead(_StochasticHead):
         action_dim: int,
         hidden_dims: Sequence[int] = (),
         *,
-        min_std: float = 1e-4,
+        init_std: float = 0.1,
+        min_std: float = 0.01,
+        max_std: float = 7.5,
+        std_activation: Literal["softplus", "exp"] | None = "softplus",
+        fixed_std: bool = False,
+        mean_limits: tuple[float, float] = (-9.0, 9.0),
+        init_last_fc_weight: float | None = None,
         low_noise_eval: bool = True,
     ) -> None:
-        super().__init__(min_std, low_noise_eval)
+        super().__init__(low_noise_eval)
+        if std_activation not in STD_ACTIVATIONS:
+            raise ValueError(f"std_activation must be one of {list(STD_ACTIVATIONS)}, got {std_activation!r}")
+        if not 0 <= min_std < max_std:
+            raise ValueError(f"the scale limits must satisfy 0 <= min_std < max_std, got min_std={min_std}, max_std={max_std}")
+        if init_std <= 0:
+            raise ValueError(f"init_std must be positive, got {init_std}")
         self.action_dim = action_dim
-        self.mlp = _mlp(in_features, 2 * action_dim, hidden_dims)
+        self.init_std, self.min_std, self.max_std = init_std, min_std, max_std
+        self.std_activation, self.fixed_std, self.mean_limits = std_activation, fixed_std, tuple(mean_limits)
+        self.mlp = make_mlp(in_features, action_dim if fixed_std else 2 * action_dim, hidden_dims)
+        if init_last_fc_weight is not None:
+            last = self.mlp[-1]
+            nn.init.uniform_(last.weight, -init_last_fc_weight, init_last_fc_weight)
+            nn.init.uniform_(last.bias, -init_last_fc_weight, init_last_fc_weight)
+
+    def scale(self, raw_scale: torch.Tensor) -> torch.Tensor:
+        """`clamp(f(raw_scale), min_std, max_std)` (the trained scale, whatever the mode)."""
+        if self.std_activation == "softplus":
+            raw_scale = F.softplus(raw_scale) * (self.init_std / math.log(2.0))
+        elif self.std_activation == "exp":
+            raw_scale = raw_scale.exp()
+        return raw_scale.clamp(self.min_std, self.max_std)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        raw_loc, raw_scale = self.mlp(features).split(self.action_dim, dim=-1)
-        return torch.tanh(raw_loc), self._scale(raw_scale)
+        raw = self.mlp(features)
+        raw_loc = raw if self.fixed_std else raw[..., : self.action_dim]
+        loc = torch.tanh(raw_loc.clamp(*self.mean_limits))
+        if self.low_noise:
+            return loc, torch.full_like(loc, LOW_NOISE_STD)
+        if self.fixed_std:
+            return loc, torch.full_like(loc, min(max(self.init_std, self.min_std), self.max_std))
+        return loc, self.scale(raw[..., self.action_dim :])
 
 
 class GMMHead(_StochasticHead):
@@ -130,7 +192,7 @@ class GMMHead(_StochasticHead):
             raise ValueError(f"num_modes must be at least 1, got {num_modes}")
         self.action_dim = action_dim
         self.num_modes = num_modes
-        self.mlp = _mlp(in_features, num_modes * (2 * action_dim + 1), hidden_dims)
+        self.mlp = make_mlp(in_features, num_modes * (2 * action_dim + 1), hidden_dims)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         k, d = self.num_modes, self.action_dim

@@ -32,15 +32,12 @@ from torch import nn
 from torchrl.data import Unbounded
 from torchrl.envs.transforms import Compose, TensorDictPrimer
 
+from manipagents.data.keys import key_tuple
 from manipagents.modules.critics import ActionSampler, PerturbationActor, QEnsemble
 from manipagents.modules.vae import VAE
 
 __all__ = ["BCQStateValue", "HierarchicalPolicy", "SubgoalPlanner", "SubgoalProposer", "ValueGuidedPlanner"]
 
-
-def _as_tuple(key: NestedKey) -> tuple[str, ...]:
-    key = unravel_key(key)
-    return (key,) if isinstance(key, str) else tuple(key)
 
 
 class SubgoalPlanner(nn.Module):
@@ -99,7 +96,7 @@ class SubgoalPlanner(nn.Module):
         super().__init__()
         if not subgoal_shapes:
             raise ValueError("a subgoal planner needs at least one subgoal entry")
-        shapes = {_as_tuple(key): tuple(shape) for key, shape in subgoal_shapes.items()}
+        shapes = {key_tuple(key): tuple(shape) for key, shape in subgoal_shapes.items()}
         not_flat = {key: shape for key, shape in shapes.items() if len(shape) != 1}
         if not_flat:
             raise ValueError(
@@ -267,7 +264,7 @@ class ValueGuidedPlanner(nn.Module):
         super().__init__()
         if num_subgoals < 1:
             raise ValueError(f"num_subgoals must be at least 1, got {num_subgoals}")
-        missing = [key for key in value.in_keys if _as_tuple(key) not in planner.subgoal_keys]
+        missing = [key for key in value.in_keys if key_tuple(key) not in planner.subgoal_keys]
         if missing:
             raise ValueError(
                 f"the value reads {missing}, which are not subgoal entries: subgoals hold {planner.subgoal_keys}"
@@ -383,7 +380,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         inner = tensordict.copy()
         inner.set("is_init", refresh)
         for key, value in self.planner.unflatten(subgoal).items(True, True):
-            inner.set(("goal", *_as_tuple(key)), value)
+            inner.set(("goal", *key_tuple(key)), value)
         inner = self.actor(inner)
         tensordict.update(inner.select(*self.actor.out_keys, strict=False))
         tensordict.set(("next", self.counter_key), steps + 1)
@@ -405,4 +402,4 @@ class HierarchicalPolicy(TensorDictModuleBase):
 def _unflatten_keys(planner: SubgoalProposer) -> list[tuple[str, ...]]:
     """The entries a flat subgoal unflattens to."""
     probe = planner.unflatten(torch.zeros(planner.subgoal_dim))
-    return [_as_tuple(key) for key in probe.keys(True, True)]
+    return [key_tuple(key) for key in probe.keys(True, True)]

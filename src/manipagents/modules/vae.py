@@ -38,9 +38,9 @@ from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from manipagents.modules.critics import _encode, cat_broadcast
-from manipagents.modules.encoders import ObservationEncoder
-from manipagents.modules.heads import _mlp
+from manipagents.modules.critics import cat_broadcast
+from manipagents.modules.encoders import ObservationEncoder, encode_observation
+from manipagents.modules.heads import make_mlp
 
 __all__ = ["PRIORS", "VAE"]
 
@@ -127,12 +127,12 @@ class VAE(nn.Module):
         self.encoder_condition = encoder()
         self.decoder_condition = encoder()
         feature_dim = 0 if self.encoder_condition is None else self.encoder_condition.out_dim
-        self.encoder_mlp = _mlp(x_dim + feature_dim, 2 * latent_dim, encoder_dims)
-        self.decoder_mlp = _mlp(latent_dim + feature_dim, x_dim, decoder_dims)
+        self.encoder_mlp = make_mlp(x_dim + feature_dim, 2 * latent_dim, encoder_dims)
+        self.decoder_mlp = make_mlp(latent_dim + feature_dim, x_dim, decoder_dims)
         if prior == "gmm":
             self.prior_condition = encoder()
             outputs = num_modes * 2 * latent_dim + (num_modes if learn_mode_weights else 0)
-            self.prior_mlp = _mlp(feature_dim, outputs, prior_dims)
+            self.prior_mlp = make_mlp(feature_dim, outputs, prior_dims)
         self.in_keys: list[NestedKey] = [] if self.encoder_condition is None else list(self.encoder_condition.in_keys)
 
     def _features(self, encoder: ObservationEncoder | None, condition: Condition) -> torch.Tensor | None:
@@ -146,7 +146,7 @@ class VAE(nn.Module):
             if len(self.in_keys) != 1:
                 raise ValueError(f"a tensor condition needs exactly one condition key, this VAE has {self.in_keys}")
             condition = TensorDict({self.in_keys[0]: condition}, batch_size=[])
-        return _encode(encoder, condition)
+        return encode_observation(encoder, condition)
 
     def encode(self, x: torch.Tensor, condition: Condition = None) -> tuple[torch.Tensor, torch.Tensor]:
         """Posterior ``q(z | x, c)`` parameters ``(mean, logvar)``, each ``[*B, latent_dim]``."""

@@ -8,33 +8,27 @@ Example::
     result = train(config)  # prints the best-success / lowest-valid-loss / last table
 """
 
-from manipagents.trainers.algorithms import (
-    AlgorithmParts,
-    DataSpec,
-    OptimizerGroup,
-    algorithm_builders,
-    build_algorithm,
-    register_algorithm,
-)
+from manipagents.trainers.algorithms import algorithm_builders, algorithm_names, build_algorithm, get_algorithm
+from manipagents.trainers.algorithms.bc import BCConfig
+from manipagents.trainers.algorithms.bc_rnn import BCRNNConfig
+from manipagents.trainers.algorithms.bcq import BCQConfig
+from manipagents.trainers.algorithms.cql import CQLConfig
+from manipagents.trainers.algorithms.gail_ppo import GAILPPOConfig
+from manipagents.trainers.algorithms.hbc import HBCConfig, PlannerConfig
+from manipagents.trainers.algorithms.iris import IRISConfig
+from manipagents.trainers.builders import ActorConfig, RNNConfig, optimizer_group
 from manipagents.trainers.checkpoint import load_checkpoint, save_checkpoint
 from manipagents.trainers.config import (
-    ActorConfig,
-    BCConfig,
-    BCQConfig,
-    BCRNNConfig,
     ConfigError,
-    CQLConfig,
     EvalConfig,
     LoggingConfig,
     ObservationConfig,
-    RNNConfig,
     TrainConfig,
     TrainingConfig,
     apply_overrides,
     config_from_dict,
     config_to_dict,
     load_config,
-    register_algorithm_config,
     save_config,
 )
 from manipagents.trainers.arguments import add_budget_arguments, add_run_arguments, budget_overrides, run_overrides
@@ -54,12 +48,14 @@ from manipagents.trainers.offline import (
     resume,
     train,
 )
-from manipagents.trainers.presets import get_preset, preset_names, register_preset, rollout_horizon
-from manipagents.trainers.hierarchical import HBCConfig, IRISConfig, PlannerConfig  # registers hbc and iris
+from manipagents.trainers.online import OnlineTrainer, resume_online, train_online
+from manipagents.trainers.parts import Algorithm, AlgorithmParts, DataSpec, OptimizerGroup
+from manipagents.trainers.presets import get_preset, preset_names, rollout_horizon
 from manipagents.trainers.selection import EvalResult, PolicySelection
 
 __all__ = [
     "ActorConfig",
+    "Algorithm",
     "AlgorithmParts",
     "BCConfig",
     "BCQConfig",
@@ -70,12 +66,14 @@ __all__ = [
     "DistributedContext",
     "EvalConfig",
     "EvalResult",
+    "GAILPPOConfig",
     "HBCConfig",
     "IRISConfig",
     "LoadedPolicy",
     "LoggingConfig",
     "ObservationConfig",
     "OfflineTrainer",
+    "OnlineTrainer",
     "OptimizerGroup",
     "PlannerConfig",
     "PolicySelection",
@@ -86,6 +84,7 @@ __all__ = [
     "TrainResult",
     "TrainingConfig",
     "algorithm_builders",
+    "algorithm_names",
     "apply_overrides",
     "build_algorithm",
     "build_parts",
@@ -98,6 +97,7 @@ __all__ = [
     "run_overrides",
     "data_spec",
     "evaluate",
+    "get_algorithm",
     "get_preset",
     "init_distributed",
     "load_checkpoint",
@@ -106,16 +106,16 @@ __all__ = [
     "make_eval_env",
     "make_logger",
     "observation_keys",
+    "optimizer_group",
     "plot_learning_curves",
     "preset_names",
     "record_video",
-    "register_algorithm",
-    "register_algorithm_config",
-    "register_preset",
     "resume",
+    "resume_online",
     "rollout_horizon",
     "save_checkpoint",
     "save_config",
     "train",
+    "train_online",
     "write_video",
 ]

@@ -8,15 +8,23 @@ the four numbers (and the rollout horizon) as the same flags.
 from __future__ import annotations
 
 import argparse
+import typing
 from pathlib import Path
 
 import torch
 
+from .config import LoggingConfig
+
 __all__ = ["add_run_arguments", "run_overrides", "add_budget_arguments", "budget_overrides"]
+
+LOGGERS = typing.get_args(typing.get_type_hints(LoggingConfig)["backend"])
 
 
 def add_run_arguments(parser: argparse.ArgumentParser, *, preset: str, table: str, episodes: int = 100) -> None:
-    """Add ``--preset --dataset --env --episodes --seed --threads --out`` (``preset``: the default column)."""
+    """Add `--preset --dataset --env --episodes --seed --threads --out --logger` (`preset`: the default column).
+
+    `--logger` sets `logging.backend`: `csv` unless given, whichever packages are installed.
+    """
     parser.add_argument("--preset", default=preset, choices=("ph", "mh", "mg"), help=f"{table} column")
     parser.add_argument("--dataset", type=Path, help="a LeRobot dataset (default: generated Lift demonstrations)")
     parser.add_argument("--env", help="evaluation task (default: the dataset's)")
@@ -24,11 +32,31 @@ def add_run_arguments(parser: argparse.ArgumentParser, *, preset: str, table: st
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--threads", type=int, default=min(2, torch.get_num_threads()), help="torch threads")
     parser.add_argument("--out", type=Path, default=Path("runs"), help="where the run folder is created")
+    parser.add_argument(
+        "--logger",
+        default="csv",
+        choices=LOGGERS,
+        help="where metrics go: csv files (default), tensorboard or wandb (each needs its package; "
+        "WANDB_MODE=offline logs W&B without an account)",
+    )
 
 
 def run_overrides(args: argparse.Namespace, dataset: Path) -> list[str]:
-    """The config overrides for the flags of :func:`add_run_arguments`, training on ``dataset``."""
-    overrides = [f"dataset={dataset}", f"seed={args.seed}", f"output_dir={args.out}", f"train.num_threads={args.threads}"]
+    """The config overrides for the flags of `add_run_arguments`, training on `dataset`.
+
+    Examples:
+        >>> parser = argparse.ArgumentParser()
+        >>> add_run_arguments(parser, preset="mh", table="Table 13")
+        >>> run_overrides(parser.parse_args(["--threads", "1", "--logger", "tensorboard"]), Path("lift"))
+        ['dataset=lift', 'seed=0', 'output_dir=runs', 'train.num_threads=1', 'logging.backend=tensorboard']
+    """
+    overrides = [
+        f"dataset={dataset}",
+        f"seed={args.seed}",
+        f"output_dir={args.out}",
+        f"train.num_threads={args.threads}",
+        f"logging.backend={args.logger}",
+    ]
     return overrides + ([f"env={args.env}"] if args.env else [])
 
 
@@ -41,7 +69,7 @@ def add_budget_arguments(
     rollouts: int,
     horizon: int | None = None,
 ) -> None:
-    """Add ``--epochs --steps-per-epoch --eval-every --rollouts --horizon`` with these defaults."""
+    """Add `--epochs --steps-per-epoch --eval-every --rollouts --horizon` with these defaults."""
     group = parser.add_argument_group("budget (robomimic App. B.2)")
     group.add_argument("--epochs", type=int, default=epochs, help="training epochs N (paper: 2000)")
     group.add_argument("--steps-per-epoch", type=int, default=steps_per_epoch, help="gradient steps per epoch M (paper: 100)")
@@ -51,7 +79,7 @@ def add_budget_arguments(
 
 
 def budget_overrides(args: argparse.Namespace) -> list[str]:
-    """The config overrides for the flags of :func:`add_budget_arguments`.
+    """The config overrides for the flags of `add_budget_arguments`.
 
     Rollouts run in batches of at most 10 envs.
 

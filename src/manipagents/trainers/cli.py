@@ -70,7 +70,5 @@ def run_train(args: argparse.Namespace) -> int:
         return 0
     from .offline import train
 
-    result = train(config)
-    if result.run_dir is not None:
-        print(f"run folder: {result.run_dir}")
+    train(config)  # its report ends with the run folder and the outputs in it
     return 0

@@ -1,14 +1,13 @@
-"""Typed training configurations, ``key=value`` overrides and their (de)serialisation.
+"""Typed run configurations, `key=value` overrides and their (de)serialisation: the machinery shared by all algorithms.
 
-A run is described by one :class:`TrainConfig`: the dataset, the evaluation env, the
-protocol of robomimic App. B.2 (``train.num_epochs`` N x ``train.steps_per_epoch`` M,
-evaluation every ``eval.every_epochs`` E epochs with ``eval.rollouts`` R rollouts), the
-observation pipeline and an algorithm section ``algo`` whose type depends on
-``algorithm`` (one dataclass per algorithm, registered with
-:func:`register_algorithm_config`). Configs are plain dataclasses: they are saved in
-every checkpoint as a dict (:func:`config_to_dict`) and rebuilt strictly
-(:func:`config_from_dict`), and command-line overrides use dotted ``key=value`` pairs
-(:func:`apply_overrides`). Unknown keys and ill-typed values are rejected with the key
+A run is described by one `TrainConfig`: the dataset, the evaluation env, the protocol
+of robomimic App. B.2 (`train.num_epochs` N x `train.steps_per_epoch` M, evaluation every
+`eval.every_epochs` E epochs with `eval.rollouts` R rollouts), the observation pipeline
+and an algorithm section `algo` whose dataclass is the algorithm's own (declared in its
+file under `manipagents/trainers/algorithms/` and listed by the registry). Configs are
+plain dataclasses: they are saved in every checkpoint as a dict (`config_to_dict`) and
+rebuilt strictly (`config_from_dict`), and command-line overrides use dotted `key=value`
+pairs (`apply_overrides`). Unknown keys and ill-typed values are rejected with the key
 at fault and a suggestion.
 """
 
@@ -23,7 +22,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-from manipagents.data.errors import suggest
+from manipagents.hints import suggest
 
 __all__ = [
     "ConfigError",
@@ -32,15 +31,7 @@ __all__ = [
     "TrainingConfig",
     "EvalConfig",
     "LoggingConfig",
-    "ActorConfig",
-    "RNNConfig",
-    "BCConfig",
-    "BCRNNConfig",
-    "BCQConfig",
-    "CQLConfig",
-    "register_algorithm_config",
     "algorithm_config_class",
-    "algorithm_names",
     "apply_overrides",
     "config_to_dict",
     "config_from_dict",
@@ -175,211 +166,18 @@ class LoggingConfig:
     project: str = "manipagents"
 
 
-# --------------------------------------------------------------------------- algorithms
-
-
-@dataclass
-class ActorConfig:
-    """The policy network after the observation encoder (robomimic App. D.1, J).
-
-    Attributes:
-        head: ``"gmm"``, ``"gaussian"`` or ``"deterministic"`` (robomimic's "no-gmm").
-        mlp_dims: hidden layers of the MLP (ReLU).
-        num_modes: GMM modes K.
-        min_std: floor added to the softplus scales.
-        low_noise_eval: replace the GMM scales by 1e-4 at rollout time (App. J).
-    """
-
-    head: Literal["gmm", "gaussian", "deterministic"] = "gmm"
-    mlp_dims: tuple[int, ...] = (1024, 1024)
-    num_modes: int = 5
-    min_std: float = 1e-4
-    low_noise_eval: bool = True
-
-
-@dataclass
-class RNNConfig:
-    """The recurrent core of BC-RNN-style policies (robomimic App. C.1, Tables 8-9).
-
-    Attributes:
-        kind: ``"lstm"`` or ``"gru"``.
-        hidden_size: hidden units per layer.
-        num_layers: stacked layers.
-        seq_len: training window length T.
-        horizon: rollout steps between two hidden-state resets.
-    """
-
-    kind: Literal["lstm", "gru"] = "lstm"
-    hidden_size: int = 400
-    num_layers: int = 2
-    seq_len: int = 10
-    horizon: int = 10
-
-
-@dataclass
-class BCConfig:
-    """BC / BC-GMM (robomimic App. C.1, Tables 6-7).
-
-    Attributes:
-        lr: Adam learning rate.
-        weight_decay: L2 regularisation of Adam.
-        max_grad_norm: gradient-norm clipping (None: no clipping, robomimic's default).
-        actor: the policy network.
-        l2_weight / l1_weight / cos_weight: weights of the MSE, smooth-L1 and cosine
-            terms for deterministic heads (robomimic ``algo.loss``).
-    """
-
-    lr: float = 1e-4
-    weight_decay: float = 0.0
-    max_grad_norm: float | None = None
-    actor: ActorConfig = field(default_factory=ActorConfig)
-    l2_weight: float = 1.0
-    l1_weight: float = 0.0
-    cos_weight: float = 0.0
-
-
-@dataclass
-class BCRNNConfig(BCConfig):
-    """BC-RNN (robomimic App. C.1, Tables 8-9): BC through a recurrent core on windows.
-
-    Attributes:
-        rnn: the recurrent core and the rollout reset horizon.
-        count_padding: average the loss over padded window steps too, as robomimic
-            does (default: padded steps are masked out).
-    """
-
-    actor: ActorConfig = field(default_factory=lambda: ActorConfig(mlp_dims=()))
-    rnn: RNNConfig = field(default_factory=RNNConfig)
-    count_padding: bool = False
-
-
-@dataclass
-class BCQConfig:
-    """BCQ (robomimic App. C.2, Tables 10-11, 19).
-
-    Attributes:
-        critic_lr: CLR, Adam learning rate of the critic ensemble.
-        action_sampler_lr: ASLR, learning rate of the action sampler.
-        actor_lr: learning rate of the perturbation actor (robomimic: 1e-3).
-        critic_dims: critic MLP hidden sizes.
-        num_critics: critics in the ensemble.
-        perturbation: use the perturbation actor ("Perturb Actor").
-        rollout_perturbation: with the actor, also perturb the rollout policy's candidates
-            (robomimic); false keeps the actor in the training target only, and the rollout
-            policy ranks the sampler's own proposals.
-        actor_dims: perturbation-actor MLP hidden sizes.
-        perturbation_scale: bound of the perturbation (0.05).
-        action_sampler: ``"vae"`` or ``"gmm"`` (Table 19's GMM sampler, a BC-GMM actor).
-        vae_kl_weight / vae_dims / vae_latent_dim / vae_prior: the VAE sampler
-            (KL weight, encoder/decoder/prior hidden sizes, latent size 14, ``"normal"``
-            or observation-conditioned ``"gmm"`` prior).
-        gmm_num_modes: modes of the GMM sampler.
-        tau: target-network soft-update rate.
-        num_action_samples: sampler draws per next state in the target (training).
-        num_eval_action_samples: candidates of the argmax-Q rollout policy.
-        ensemble_weight: lambda of the min/max target mix (0.75).
-        gamma: discount.
-        n_step: n-step returns.
-        infinite_horizon: treat terminal states as absorbing.
-        max_grad_norm: gradient-norm clipping of every network (None: none).
-    """
-
-    critic_lr: float = 1e-4
-    action_sampler_lr: float = 1e-4
-    actor_lr: float = 1e-3
-    critic_dims: tuple[int, ...] = (300, 400)
-    num_critics: int = 2
-    perturbation: bool = False
-    rollout_perturbation: bool = True
-    actor_dims: tuple[int, ...] = (300, 400)
-    perturbation_scale: float = 0.05
-    action_sampler: Literal["vae", "gmm"] = "vae"
-    vae_kl_weight: float = 0.05
-    vae_dims: tuple[int, ...] = (300, 400)
-    vae_latent_dim: int = 14
-    vae_prior: Literal["normal", "gmm"] = "normal"
-    gmm_num_modes: int = 5
-    tau: float = 5e-4
-    num_action_samples: int = 10
-    num_eval_action_samples: int = 100
-    ensemble_weight: float = 0.75
-    gamma: float = 0.99
-    n_step: int = 1
-    infinite_horizon: bool = False
-    max_grad_norm: float | None = None
-
-
-@dataclass
-class CQLConfig:
-    """CQL with the Lagrange dual (robomimic App. C.3, Tables 14-15).
-
-    Attributes:
-        critic_lr: Q-network learning rate (also the Lagrange multiplier's).
-        actor_lr: policy learning rate (also the entropy weight's).
-        critic_dims / actor_dims: MLP hidden sizes.
-        num_critics: critics in the ensemble.
-        deterministic_backup: drop the entropy term from the target.
-        bc_start_steps: gradient steps with the BC actor objective first.
-        lagrange_threshold: tau of the Lagrange variant (None: fixed ``cql_weight``).
-        cql_weight: the conservative weight without Lagrange.
-        num_random: actions per proposal distribution in the log-sum-exp (3x in total).
-        target_entropy: entropy target (None: ``-|A|``).
-        tau: target-network soft-update rate.
-        gamma: discount.
-        n_step: n-step returns.
-        infinite_horizon: treat terminal states as absorbing.
-        max_grad_norm: gradient-norm clipping of every network (None: none).
-    """
-
-    critic_lr: float = 1e-3
-    actor_lr: float = 3e-4
-    critic_dims: tuple[int, ...] = (300, 400)
-    actor_dims: tuple[int, ...] = (300, 400)
-    num_critics: int = 2
-    deterministic_backup: bool = True
-    bc_start_steps: int = 0
-    lagrange_threshold: float | None = 5.0
-    cql_weight: float = 1.0
-    num_random: int = 10
-    target_entropy: float | None = None
-    tau: float = 5e-3
-    gamma: float = 0.99
-    n_step: int = 1
-    infinite_horizon: bool = False
-    max_grad_norm: float | None = None
-
-
-_ALGORITHM_CONFIGS: dict[str, type] = {}
-
-
-def register_algorithm_config(name: str, config_class: type) -> type:
-    """Declare the config dataclass of algorithm ``name`` (the type of ``TrainConfig.algo``)."""
-    if not dataclasses.is_dataclass(config_class):
-        raise TypeError(f"the config of algorithm {name!r} must be a dataclass, got {config_class!r}")
-    _ALGORITHM_CONFIGS[name] = config_class
-    return config_class
-
-
-def algorithm_names() -> list[str]:
-    """Names of the algorithms that have a registered config."""
-    return sorted(_ALGORITHM_CONFIGS)
+# --------------------------------------------------------------------------- algorithm sections
 
 
 def algorithm_config_class(name: str) -> type:
-    """The config dataclass of algorithm ``name``."""
-    try:
-        return _ALGORITHM_CONFIGS[name]
-    except KeyError:
-        raise ConfigError(
-            f"unknown algorithm {name!r}{suggest(name, _ALGORITHM_CONFIGS)}; "
-            f"available: {algorithm_names()}"
-        ) from None
+    """The dataclass of `TrainConfig.algo` for algorithm `name` (from the algorithm registry)."""
+    from .algorithms import get_algorithm
+
+    return get_algorithm(name).config
 
 
-register_algorithm_config("bc", BCConfig)
-register_algorithm_config("bc_rnn", BCRNNConfig)
-register_algorithm_config("bcq", BCQConfig)
-register_algorithm_config("cql", CQLConfig)
+def _default_algo() -> Any:
+    return algorithm_config_class(TrainConfig.algorithm)()
 
 
 # --------------------------------------------------------------------------- the run
@@ -419,7 +217,7 @@ class TrainConfig:
     train: TrainingConfig = field(default_factory=TrainingConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
-    algo: Any = field(default_factory=BCRNNConfig)
+    algo: Any = field(default_factory=_default_algo)
 
     def __post_init__(self) -> None:
         expected = algorithm_config_class(self.algorithm)

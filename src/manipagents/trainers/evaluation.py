@@ -18,6 +18,7 @@ from tensordict.nn import InteractionType, TensorDictModuleBase, set_interaction
 from tensordict.utils import NestedKey
 from torchrl.envs import EnvBase
 
+from manipagents.data.keys import key_tuple
 from manipagents.data.normalize import Normalizer
 
 from .selection import EvalResult
@@ -154,12 +155,8 @@ def record_video(
     for _ in range(max_steps):
         td = policy(td)
         td, td_next = env.step_and_maybe_reset(td)
-        frames.append(td.get(("next", *_as_tuple(frame_key))).reshape(-1, *frames[0].shape)[0])
+        frames.append(td.get(("next", *key_tuple(frame_key))).reshape(-1, *frames[0].shape)[0])
         if td.get(("next", "done")).reshape(-1)[0]:
             break
         td = td_next
     return torch.stack(frames).cpu().numpy()
-
-
-def _as_tuple(key: NestedKey) -> tuple[str, ...]:
-    return (key,) if isinstance(key, str) else tuple(key)

@@ -6,7 +6,8 @@ policy with R rollouts every E epochs (and at the last epoch), and keeps three
 checkpoints — best success rate, lowest validation loss, last — whose results it prints
 side by side at the end (the lowest-validation-loss checkpoint is evaluated then if its
 epoch had no rollouts). Everything algorithm-specific comes from
-:class:`~manipagents.trainers.algorithms.AlgorithmParts`.
+[`AlgorithmParts`][manipagents.trainers.AlgorithmParts]; the replay buffers read the
+entries the loss declares in its `in_keys`.
 
 Reproducibility: the replay buffers sample with their own seeded generators,
 evaluation seeds the RNGs per epoch and restores them afterwards, and every checkpoint
@@ -30,17 +31,20 @@ from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
-from manipagents.data.errors import DatasetError, suggest
+from manipagents.data.errors import DatasetError
 from manipagents.data.keys import feature_to_key, key_to_feature
 from manipagents.data.normalize import Normalizer
 
-from .algorithms import AlgorithmParts, DataSpec, build_algorithm
+from manipagents.hints import suggest
+
+from .algorithms import build_algorithm
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict, save_config
 from .distributed import DistributedContext, init_distributed
 from .evaluation import RolloutPolicy, evaluate, record_video
 from .logging import TRAIN_KEY, VALID_KEY, RunLogger, make_logger, write_video
 from .cores import configure_cores
+from .parts import AlgorithmParts, DataSpec
 from .presets import rollout_horizon
 from .selection import SELECTION_TAGS, EvalResult, PolicySelection
 
@@ -305,9 +309,24 @@ class OfflineTrainer:
         self.logger.log_text("selection", table)
         if self.run_dir is not None:
             (self.run_dir / "selection.txt").write_text(table + "\n")
+            print(self.outputs())
+
+    def outputs(self) -> str:
+        """Where the run's outputs are: the run folder, checkpoints, logs, learning curves and
+        the rollout video of the best-success epoch (the last two when they were written)."""
+        run = self.run_dir
+        lines = [f"run folder:      {run}", f"checkpoints:     {run / 'checkpoints'}", f"logs:            {run / 'logs'}"]
+        if (run / "learning_curves.png").is_file():
+            lines.append(f"learning curves: {run / 'learning_curves.png'}")
+        best = self.selection.best_success
+        video = run / "videos" / f"epoch_{best:05d}.mp4" if best is not None else None
+        if video is not None and video.is_file():
+            lines.append(f"rollout video:   {video} (best success)")
+        return "\n".join(lines)
 
     def close(self) -> None:
-        """Close the evaluation env."""
+        """Close the evaluation env and the logger."""
+        self.logger.close()
         if self._env is not None:
             self._env.close()
             self._env = None
@@ -520,7 +539,11 @@ def _load_source(config: TrainConfig) -> Any:
     return load_lerobot(config.dataset, cache_dir=config.dataset_cache)
 
 
-def _replay_buffers(config: TrainConfig, parts: AlgorithmParts, source: Any, rank: int, device: torch.device):
+def _replay_buffers(
+    config: TrainConfig, parts: AlgorithmParts, source: Any, rank: int, device: torch.device, normalizer: Normalizer | None
+):
+    """The train (and validation) buffers sampling what the loss reads, normalised as configured,
+    and their generators (checkpointed)."""
     from manipagents.data.replay import make_replay_buffer
 
     train_cfg = config.train
@@ -528,7 +551,7 @@ def _replay_buffers(config: TrainConfig, parts: AlgorithmParts, source: Any, ran
         kind=parts.sample_kind,
         batch_size=train_cfg.batch_size,
         filter_key=train_cfg.filter_key,
-        keys=parts.sample_keys,
+        keys=parts.sample_keys(source),
         device=device,
         **parts.sampler_kwargs,
     )
@@ -543,9 +566,13 @@ def _replay_buffers(config: TrainConfig, parts: AlgorithmParts, source: Any, ran
     valid_buffer = None
     if train_cfg.valid_split is not None and train_cfg.validation_batches > 0:
         valid_buffer = make_replay_buffer(source, split=train_cfg.valid_split, seed=derive_seed(config.seed, 2), **common)
-    generators = {"train": train_buffer.sampler.generator}
-    if valid_buffer is not None:
-        generators["valid"] = valid_buffer.sampler.generator
+    buffers = {"train": train_buffer, "valid": valid_buffer}
+    buffers = {name: buffer for name, buffer in buffers.items() if buffer is not None}
+    if normalizer is not None:
+        normalizer.to(device)
+        for buffer in buffers.values():
+            buffer.append_transform(normalizer)
+    generators = {name: buffer.sampler.generator for name, buffer in buffers.items()}
     return train_buffer, valid_buffer, generators
 
 
@@ -559,6 +586,88 @@ def _run_dir(config: TrainConfig) -> Path:
         suffix += 1
     run_dir.mkdir(parents=True)
     return run_dir
+
+
+def _training_device(config: TrainConfig) -> tuple[DistributedContext, torch.device]:
+    """This process's place in a data-parallel run and its device; sets `train.num_threads`."""
+    context, device = init_distributed(config.device)
+    device = device or torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
+    if config.train.num_threads is not None:
+        torch.set_num_threads(config.train.num_threads)
+    return context, device
+
+
+def _with_dataset_env(config: TrainConfig, source: Any) -> TrainConfig:
+    """`config` with `env` read from the dataset's metadata when it names none."""
+    if config.env is not None:
+        return config
+    name = getattr(source, "meta", {}).get("env", {}).get("name")
+    return apply_overrides(config, [f"env={name}"]) if name else config
+
+
+def _replicated_parts(
+    config: TrainConfig, spec: DataSpec, source: Any, device: torch.device, context: DistributedContext, *, init_weights: bool
+) -> AlgorithmParts:
+    """The parts built under the run's seed (`train.init_weights` loaded when `init_weights`),
+    rank 0's weights copied to every rank, then each rank's RNGs seeded apart."""
+    seed_everything(config.seed)
+    parts = build_parts(config, spec, source, device)
+    if init_weights and config.train.init_weights is not None:
+        parts.loss.load_state_dict(load_checkpoint(config.train.init_weights, device)["model"])
+    context.broadcast_module(parts.loss)
+    seed_everything(derive_seed(config.seed, 0, context.rank))
+    return parts
+
+
+def _run_outputs(
+    config: TrainConfig, context: DistributedContext, run_dir: str | Path | None, *, log_hparams: bool
+) -> tuple[Path | None, RunLogger]:
+    """The run folder (with `config.json`) and the metric logger; nothing is written off rank 0."""
+    if not context.is_main:
+        return None, RunLogger(None)
+    folder = Path(run_dir) if run_dir is not None else _run_dir(config)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_config(config, folder / "config.json")
+    backend = make_logger(config.logging.backend, exp_name="logs", log_dir=folder, project=config.logging.project)
+    logger = RunLogger(backend, folder / "learning_curves.png" if config.logging.plot else None)
+    if log_hparams:
+        logger.log_hparams(config_to_dict(config))
+    return folder, logger
+
+
+def _env_factories(
+    config: TrainConfig,
+    parts: AlgorithmParts,
+    spec: DataSpec,
+    env_factory: Callable[[AlgorithmParts], EnvBase] | None,
+    *,
+    wants_rollouts: bool,
+) -> tuple[Callable[[], EnvBase] | None, Callable[[], EnvBase] | None]:
+    """The evaluation and video env factories: none without rollouts, the caller's
+    `env_factory`, or `config.env` through `make_eval_env`."""
+    if config.eval.every_epochs < 1 or not wants_rollouts:
+        return None, None
+    if env_factory is not None:
+        return (lambda: env_factory(parts)), None
+    if config.env is None:
+        raise ValueError(
+            "no evaluation env: set env=... (e.g. env=Lift), or eval.every_epochs=0 to train without rollouts"
+        )
+    image_size = _image_size(spec)
+
+    def evaluation_env() -> EnvBase:
+        return make_eval_env(
+            config, parts, num_envs=config.eval.num_envs, obs_mode=config.obs_mode,
+            seed=derive_seed(config.seed, 4), image_size=image_size or 84,
+        )
+
+    def video_env() -> EnvBase:
+        return make_eval_env(
+            config, parts, num_envs=1, obs_mode="all", seed=derive_seed(config.seed, 5),
+            image_size=image_size or config.eval.video_size,
+        )
+
+    return evaluation_env, video_env if config.eval.video else None
 
 
 def train(
@@ -586,62 +695,15 @@ def train(
     Runs data-parallel when launched by ``torchrun`` (see
     :mod:`manipagents.trainers.distributed`).
     """
-    context, device = init_distributed(config.device)
-    device = device or torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if config.train.num_threads is not None:
-        torch.set_num_threads(config.train.num_threads)
+    context, device = _training_device(config)
     source = source if source is not None else _load_source(config)
-    if config.env is None:
-        env_meta = getattr(source, "meta", {}).get("env", {})
-        if env_meta.get("name"):
-            config = apply_overrides(config, [f"env={env_meta['name']}"])
-    names = observation_keys(config, source)
-    spec = data_spec(source, names)
-    seed_everything(config.seed)
-    parts = build_parts(config, spec, source, device)
-    if config.train.init_weights is not None and checkpoint is None:
-        parts.loss.load_state_dict(load_checkpoint(config.train.init_weights, device)["model"])
-    context.broadcast_module(parts.loss)
-    seed_everything(derive_seed(config.seed, 0, context.rank))
+    config = _with_dataset_env(config, source)
+    spec = data_spec(source, observation_keys(config, source))
+    parts = _replicated_parts(config, spec, source, device, context, init_weights=checkpoint is None)
     normalizer = make_normalizer(config, source, spec)
-    train_buffer, valid_buffer, generators = _replay_buffers(config, parts, source, context.rank, device)
-    if normalizer is not None:
-        normalizer.to(device)
-        train_buffer.append_transform(normalizer)
-        if valid_buffer is not None:
-            valid_buffer.append_transform(normalizer)
-
-    folder = None
-    logger = RunLogger(None)
-    if context.is_main:
-        folder = Path(run_dir) if run_dir is not None else _run_dir(config)
-        folder.mkdir(parents=True, exist_ok=True)
-        save_config(config, folder / "config.json")
-        backend = make_logger(config.logging.backend, exp_name="logs", log_dir=folder, project=config.logging.project)
-        logger = RunLogger(backend, folder / "learning_curves.png" if config.logging.plot else None)
-        if checkpoint is None:
-            logger.log_hparams(config_to_dict(config))
-
-    wants_rollouts = config.eval.every_epochs > 0 and context.is_main
-    if wants_rollouts and env_factory is None and config.env is None:
-        raise ValueError(
-            "no evaluation env: set env=... (e.g. env=Lift), or eval.every_epochs=0 to train without rollouts"
-        )
-    factory = video_factory = None
-    if wants_rollouts and env_factory is not None:
-        factory = lambda: env_factory(parts)  # noqa: E731
-    elif wants_rollouts:
-        image_size = _image_size(spec)
-        factory = lambda: make_eval_env(  # noqa: E731
-            config, parts, num_envs=config.eval.num_envs, obs_mode=config.obs_mode,
-            seed=derive_seed(config.seed, 4), image_size=image_size or 84,
-        )
-        if config.eval.video:
-            video_factory = lambda: make_eval_env(  # noqa: E731
-                config, parts, num_envs=1, obs_mode="all", seed=derive_seed(config.seed, 5),
-                image_size=image_size or config.eval.video_size,
-            )
-
+    train_buffer, valid_buffer, generators = _replay_buffers(config, parts, source, context.rank, device, normalizer)
+    folder, logger = _run_outputs(config, context, run_dir, log_hparams=checkpoint is None)
+    factory, video_factory = _env_factories(config, parts, spec, env_factory, wants_rollouts=context.is_main)
     trainer = OfflineTrainer(
         config,
         parts,

@@ -1,0 +1,247 @@
+"""The online GAIL + PPO trainer: config checks, parts, collected rewards, updates, bad input, checkpoints and resume."""
+
+from __future__ import annotations
+
+import copy
+import os
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from manipagents.data import load_lerobot
+from manipagents.data.errors import DatasetError
+from manipagents.envs import make_env
+from manipagents.envs.collect import cached_demonstrations
+from manipagents.envs.rewards import LIFT_STAGES
+from manipagents.trainers import ConfigError, apply_overrides, get_preset, load_checkpoint, load_policy
+from manipagents.trainers.algorithms.gail_ppo import ARM_KEYS, network_keys
+from manipagents.trainers.offline import build_parts
+from manipagents.trainers.online import (
+    EpisodeTracker,
+    OnlineTrainer,
+    _factories,
+    _probe_spec,
+    adapt_kl_beta,
+    check_action_spec,
+    demonstration_buffer,
+    make_collector,
+    make_curriculum,
+    make_training_env,
+    resume_online,
+    train_online,
+)
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+TINY = [
+    "algo.num_envs=2", "algo.window=10", "algo.lstm_hidden=8", "algo.low_dim_dims=[8]", "algo.value_dims=[8]",
+    "algo.discriminator_dims=[8]", "algo.ppo_updates=2", "algo.discriminator_updates=2", "algo.episode_length=15",
+    "train.batch_size=16", "eval.rollouts=2", "eval.num_envs=2", "logging.progress=false",
+]
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    os.environ.setdefault("MANIPAGENTS_CACHE", str(tmp_path_factory.mktemp("cache")))
+    return load_lerobot(cached_demonstrations("Lift", "ph", 4, seed=0))
+
+
+def _config(*overrides: str):
+    return apply_overrides(get_preset("gail_ppo/low_dim/lift"), [*TINY, *overrides])
+
+
+def _parts(config, demos):
+    spec = _probe_spec(config)
+    torch.manual_seed(0)
+    return spec, build_parts(config, spec, demos, torch.device("cpu"))
+
+
+# --------------------------------------------------------------------------- config
+
+
+@pytest.mark.parametrize("value", ["-0.1", "1.5"])
+def test_lam_outside_the_unit_interval_is_rejected(value):
+    with pytest.raises(ConfigError, match=rf"algo.lam .*\[0, 1\], got {value}"):
+        _config(f"algo.lam={value}")
+
+
+def test_the_study_variants_are_plain_overrides():
+    full = _config()
+    assert (full.algo.lam, full.algo.curriculum, full.algo.value_input) == (0.5, True, "privileged")
+    keys = network_keys(full)
+    assert keys["discriminator"] == ("observation.object",) and not set(ARM_KEYS) & set(keys["discriminator"])
+    assert keys["value"] == ("observation.privileged_state",)
+    assert _config("algo.lam=0").algo.lam == 0.0 and _config("algo.lam=1").algo.lam == 1.0
+    assert _config("algo.curriculum=false").algo.curriculum is False
+    policy_inputs = network_keys(_config("algo.value_input=observation"))
+    assert policy_inputs["value"] == policy_inputs["policy"]
+    unmasked = network_keys(_config(f"algo.discriminator_keys=[observation.object,{','.join(ARM_KEYS)}]"))
+    assert set(ARM_KEYS) < set(unmasked["discriminator"])
+
+
+def test_the_app_a_preset_follows_the_paper():
+    config = get_preset("gail_ppo/image/stack")
+    algo = config.algo
+    assert (algo.policy_lr, algo.value_lr, algo.discriminator_lr, algo.auxiliary_lr) == (1e-4, 1e-3, 1e-4, 1e-4)
+    assert (algo.window, algo.ppo_updates, algo.discriminator_updates, algo.auxiliary_updates) == (50, 50, 5, 5)
+    assert (algo.lstm_hidden, algo.init_log_std, algo.discriminator_dims, algo.episode_length) == (100, -1.0, (100, 64), 500)
+    assert algo.auxiliary and "observation.images.agentview" in network_keys(config)["policy"]
+
+
+# --------------------------------------------------------------------------- parts
+
+
+def test_each_network_reads_only_its_own_keys_and_optimisers_partition_them(demos):
+    config = _config()
+    _, parts = _parts(config, demos)
+    losses = parts.loss
+    assert set(parts.policy.in_keys) >= {("observation", "object"), ("observation", "robot0_eef_pos")}
+    assert ("observation", "privileged_state") not in parts.policy.in_keys
+    assert losses.ppo.critic_network.in_keys == [("observation", "privileged_state")]
+    assert losses.discriminator_loss.discriminator.in_keys == [("observation", "object")]
+    owned = [p for group in parts.optimizers for p in group.parameters]
+    assert len({id(p) for p in owned}) == len(owned)
+    assert {id(p) for p in owned} == {id(p) for p in losses.parameters() if p.requires_grad}
+    lrs = {group.name: group.optimizer.param_groups[0]["lr"] for group in parts.optimizers}
+    assert lrs == {"policy": config.algo.policy_lr, "value": config.algo.value_lr, "discriminator": config.algo.discriminator_lr}
+
+
+def _batches(config, parts, demos, count):
+    curriculum = make_curriculum(config, demos)
+    collector = make_collector(
+        config, lambda: make_training_env(config, parts, curriculum, seed=0), parts.policy, parts.loss.reward,
+        total_frames=count * config.algo.frames_per_batch,
+    )
+    batches = [batch for batch in collector]
+    collector.shutdown()
+    return batches
+
+
+def test_collected_batches_carry_their_own_task_reward_and_the_hybrid_reward(demos):
+    config = _config()
+    _, parts = _parts(config, demos)
+    batches = _batches(config, parts, demos, 3)
+    stage_reward = torch.tensor(LIFT_STAGES.values)
+    for batch in batches:
+        assert batch.shape == (2, 10)
+        nxt = batch["next"]
+        torch.testing.assert_close(nxt["reward_task"], stage_reward[nxt["stage"]])  # staged reward of this batch
+        torch.testing.assert_close(nxt["reward"], 0.5 * nxt["reward_gail"] + 0.5 * nxt["reward_task"])
+    # the curriculum starts episodes above stage 0 (control for the check above)
+    assert any(bool((batch["next", "stage"] > 0).any()) for batch in batches)
+
+
+def _trainer(config, parts, spec, demos):
+    buffer = demonstration_buffer(config, parts, demos, seed=0)
+    return OnlineTrainer(config, parts, spec, demonstrations=buffer, factories=_factories(config, parts, None))
+
+
+def test_each_phase_moves_only_its_own_networks_and_beta_adapts_once_per_batch(demos):
+    config = _config("algo.curriculum=false")
+    spec, parts = _parts(config, demos)
+    trainer = _trainer(config, parts, spec, demos)
+    (batch,) = _batches(config, parts, demos, 1)
+    groups = {group.name: group for group in parts.optimizers}
+
+    def snapshot():
+        return {name: [p.detach().clone() for p in group.parameters] for name, group in groups.items()}
+
+    def moved(before):
+        return {n for n, ps in before.items() if any(not torch.equal(a, b) for a, b in zip(ps, groups[n].parameters))}
+
+    before = snapshot()
+    beta = float(parts.loss.ppo.beta)
+    metrics = trainer.ppo_updates(batch)
+    assert moved(before) == {"policy", "value"}
+    assert metrics["ppo/beta"] in (2 * beta, beta, beta / 2)
+    before = snapshot()
+    metrics = trainer.discriminator_updates(batch)
+    assert moved(before) == {"discriminator"}
+    assert 0.0 <= metrics["discriminator/expert_accuracy"] <= 1.0
+
+
+def test_kl_beta_follows_the_distributed_ppo_rule():
+    ppo = type("P", (), {"dtarg": 0.01, "beta": torch.tensor(1.0)})()
+    assert adapt_kl_beta(ppo, 0.02) == 2.0  # above 1.5 dtarg: doubled
+    assert adapt_kl_beta(ppo, 0.01) == 2.0  # inside [dtarg / 1.5, 1.5 dtarg]: kept
+    assert adapt_kl_beta(ppo, 0.001) == 1.0  # below dtarg / 1.5: halved
+
+
+def test_episode_tracker_joins_episodes_across_windows():
+    tracker = EpisodeTracker(2)
+
+    def window(task, stage, done):
+        n = {
+            "reward_task": torch.tensor(task, dtype=torch.float32).unsqueeze(-1),
+            "reward_gail": torch.ones(2, 2, 1),
+            "stage": torch.tensor(stage).unsqueeze(-1),
+            "success": torch.tensor(stage).unsqueeze(-1) == 2,
+            "done": torch.tensor(done).unsqueeze(-1),
+        }
+        return TensorDict({"next": TensorDict(n, [2, 2])}, [2, 2])
+
+    assert tracker.update(window([[1, 2], [0, 0]], [[1, 2], [0, 0]], [[False, False], [False, True]])) == {
+        "episode/task_return": 0.0, "episode/gail_return": 2.0, "episode/stage": 0.0, "episode/success": 0.0,
+    }
+    out = tracker.update(window([[3, 4], [5, 0]], [[0, 0], [1, 0]], [[True, False], [False, True]]))
+    # env 0: 1 + 2 + 3 over three steps, stage 2 reached; env 1: its second episode, 5 + 0
+    assert out == {"episode/task_return": 5.5, "episode/gail_return": 2.5, "episode/stage": 1.5, "episode/success": 0.5}
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_demonstrations_lacking_a_discriminator_key_name_it(demos):
+    config = _config("algo.discriminator_keys=[observation.object,observation.privileged_state]")
+    _, parts = _parts(config, demos)
+    with pytest.raises(DatasetError, match=r"lack \['observation.privileged_state'\], read by the discriminator"):
+        demonstration_buffer(config, parts, demos, seed=0)
+
+
+def test_a_dataset_without_states_is_refused_when_the_curriculum_is_on(demos):
+    stateless = copy.copy(demos)
+    stateless.features = {name: f for name, f in demos.features.items() if name != "state"}
+    with pytest.raises(DatasetError, match="no 'state' feature"):
+        make_curriculum(_config(), stateless)
+    assert make_curriculum(_config("algo.curriculum=false"), stateless) is None
+
+
+def test_an_env_whose_actions_do_not_fit_the_policy_is_refused(demos):
+    spec, _ = _parts(_config(), demos)
+    env = make_env("Lift", seed=0)
+    check_action_spec(env, spec)  # the control: the Lift env fits
+    wider = type(spec)(obs_shapes=spec.obs_shapes, obs_dtypes=spec.obs_dtypes, action_dim=9)
+    with pytest.raises(ValueError, match=r"takes 7-D actions .* built for 9-D actions"):
+        check_action_spec(env, wider, "training env")
+    env.close()
+
+
+# --------------------------------------------------------------------------- end to end
+
+
+def test_training_checkpoints_reports_and_resumes(demos, tmp_path, capsys):
+    config = _config(
+        "algo.total_frames=60", "eval.every_epochs=2", f"output_dir={tmp_path}", f"dataset={demos.root}",
+        "train.checkpoint_every=1",
+    )
+    result = train_online(config, source=demos)
+    run = result.run_dir
+    out = capsys.readouterr().out
+    assert "best checkpoint: batch" in out and "success rate" in out
+    assert [row["epoch"] for row in result.history] == [1.0, 2.0, 3.0]
+    assert [row["frames"] for row in result.history] == [20.0, 40.0, 60.0]
+    assert {"eval/success_rate", "train/gail_reward", "discriminator/expert_accuracy"} <= set(result.history[1])
+    last = load_checkpoint(run / "checkpoints" / "last.pt")
+    assert (last["epoch"], last["step"]) == (3, 60)
+    assert (run / "checkpoints" / "best_success.pt").is_file() and (run / "report.txt").is_file()
+    loaded = load_policy(run / "checkpoints" / "last.pt")  # a checkpoint deploys without the demonstrations
+    env = loaded.make_env(1)
+    with torch.no_grad():
+        assert env.rollout(3, loaded.policy)["action"].shape == (3, 7)
+    env.close()
+
+    resumed = resume_online(run, overrides=["algo.total_frames=100"], source=demos)
+    assert [row["epoch"] for row in resumed.history] == [1.0, 2.0, 3.0, 4.0, 5.0]
+    assert resumed.history[:3] == result.history
+    assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 100
