@@ -2,11 +2,11 @@
 
 Subpackages:
 
-* :mod:`manipagents.data` — LeRobot datasets (v2.x / v3.0) as TorchRL replay buffers.
-* :mod:`manipagents.envs` — simulated manipulation tasks and scripted demonstrators.
-* :mod:`manipagents.modules` — encoders, heads, distributions, recurrent cores.
-* :mod:`manipagents.losses` — one ``LossModule`` per algorithm.
-* :mod:`manipagents.trainers` — offline training loop, evaluation, checkpoints.
+* [`manipagents.data`][manipagents.data] — LeRobot datasets (v2.x / v3.0) as TorchRL replay buffers.
+* [`manipagents.envs`][manipagents.envs] — simulated manipulation tasks and scripted demonstrators.
+* [`manipagents.modules`][manipagents.modules] — encoders, heads, distributions, recurrent cores.
+* [`manipagents.losses`][manipagents.losses] — one `LossModule` per algorithm.
+* [`manipagents.trainers`][manipagents.trainers] — offline training loop, evaluation, checkpoints.
 """
 
 __version__ = "0.1.0"

@@ -1,4 +1,4 @@
-"""The ``manipagents`` command: ``info``, ``collect``, ``convert`` and ``train``."""
+"""The `manipagents` command: `info`, `collect`, `convert` and `train`."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ __all__ = ["main", "format_info"]
 
 
 def format_info(source) -> str:
-    """A human-readable summary of a dataset (what ``manipagents info`` prints)."""
+    """A human-readable summary of a dataset (what `manipagents info` prints)."""
     lines = [
         f"dataset     {source.root}",
         f"version     {source.codebase_version}",
@@ -56,7 +56,7 @@ def _convert(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the ``manipagents`` command."""
+    """The argument parser of the `manipagents` command."""
     parser = argparse.ArgumentParser(prog="manipagents", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _mount(sub, name: str, module: str, add: str, run: str, help: str) -> None:
-    """Add subcommand ``name`` whose arguments and action live in ``module``."""
+    """Add subcommand `name` whose arguments and action live in `module`."""
     import importlib
 
     mod = importlib.import_module(module)
@@ -91,7 +91,7 @@ def _mount(sub, name: str, module: str, add: str, run: str, help: str) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the ``manipagents`` console script."""
+    """Entry point of the `manipagents` console script."""
     args = build_parser().parse_args(argv)
     return int(args.func(args) or 0)
 

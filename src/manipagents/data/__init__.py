@@ -1,10 +1,10 @@
 """LeRobot datasets (v2.0 / v2.1 / v3.0) as memory-mapped TensorDicts and TorchRL replay buffers.
 
-* :func:`load_lerobot` opens a local dataset folder as a :class:`LeRobotSource`;
-* :func:`make_replay_buffer` samples steps, sequences, subgoals or transitions from it;
-* :class:`Normalizer` / :func:`compute_stats` normalise observations and actions;
-* :class:`LeRobotWriter` writes v3.0 datasets (with `write_checksums` digests that
-  `load_lerobot` verifies); :func:`convert_robomimic` converts
+* `load_lerobot` opens a local dataset folder as a `LeRobotSource`;
+* `make_replay_buffer` samples steps, sequences, subgoals or transitions from it;
+* `Normalizer` / `compute_stats` normalise observations and actions;
+* `LeRobotWriter` writes v3.0 datasets (with `write_checksums` digests that
+  `load_lerobot` verifies); `convert_robomimic` converts
   robomimic hdf5 files.
 """
 

@@ -3,21 +3,21 @@
 The first open of a dataset streams its parquet files (row group by row group) and
 decodes its images and videos once into preallocated memory-mapped tensors, so a
 dataset larger than RAM converts and opens. The result lives under
-``<cache_dir>/<name>-<fingerprint>/``; the fingerprint hashes the metadata files and
+`<cache_dir>/<name>-<fingerprint>/`; the fingerprint hashes the metadata files and
 the names, sizes and modification times of the data and video files, so a second open
 maps the storage without decoding anything and a changed dataset is converted again.
 Conversion writes to a temporary folder renamed into place at the end (atomic).
 
-Storage layout (all ``[N]`` rows, N = number of frames):
+Storage layout (all `[N]` rows, N = number of frames):
 
-* every non-string feature at its nested key (``observation.images.front`` →
-  ``("observation", "images", "front")``, uint8 HWC), ``episode_index`` as ``"episode"``;
-* ``("next", "reward")`` float32 ``[N, 1]``, ``("next", "terminated" | "truncated" |
-  "done")`` bool ``[N, 1]`` (``done`` is always set at an episode's last frame),
-  ``("next", "success")`` when the data has it, ``"is_init"`` bool ``[N, 1]``;
-* ``("next", "observation", ...)`` for the low-dimensional observations: the following
+* every non-string feature at its nested key (`observation.images.front` →
+  `("observation", "images", "front")`, uint8 HWC), `episode_index` as `"episode"`;
+* `("next", "reward")` float32 `[N, 1]`, `("next", "terminated" | "truncated" |
+  "done")` bool `[N, 1]` (`done` is always set at an episode's last frame),
+  `("next", "success")` when the data has it, `"is_init"` bool `[N, 1]`;
+* `("next", "observation", ...)` for the low-dimensional observations: the following
   frame of the same episode, the frame itself at the episode's last frame. Image
-  observations are not duplicated: ``next_index`` (stored next to the data) gives the
+  observations are not duplicated: `next_index` (stored next to the data) gives the
   row of the next frame.
 """
 
@@ -70,7 +70,7 @@ _CHUNK = 1 << 16
 
 
 def resolve_cache_dir(cache_dir: str | Path | None) -> Path:
-    """``cache_dir``, else ``$MANIPAGENTS_CACHE``, else ``<user cache dir>/manipagents/datasets``."""
+    """`cache_dir`, else `$MANIPAGENTS_CACHE`, else `<user cache dir>/manipagents/datasets`."""
     if cache_dir is not None:
         return Path(cache_dir)
     if os.environ.get("MANIPAGENTS_CACHE"):
@@ -100,7 +100,7 @@ def fingerprint(root: Path) -> str:
 
 
 def entry_name(root: Path, key: str) -> str:
-    """Cache folder name of the dataset ``root`` with content key ``key``."""
+    """Cache folder name of the dataset `root` with content key `key`."""
     return f"{re.sub(r'[^A-Za-z0-9_.-]+', '_', root.resolve().name) or 'dataset'}-{key}"
 
 
@@ -108,7 +108,7 @@ def entry_name(root: Path, key: str) -> str:
 
 
 class _Converter:
-    """Streams one :class:`DatasetLayout` into memory-mapped storage under ``dest``."""
+    """Streams one `DatasetLayout` into memory-mapped storage under `dest`."""
 
     def __init__(self, layout: DatasetLayout, dest: Path, *, tolerance_s: float):
         self.layout = layout
@@ -258,7 +258,7 @@ class _Converter:
             )
 
     def _find_invalid(self) -> dict[str, str]:
-        """Episodes with NaN or inf in an action or observation: ``{position: reason}``."""
+        """Episodes with NaN or inf in an action or observation: `{position: reason}`."""
         invalid: dict[str, str] = {}
         for name, spec in self.features.items():
             if spec.is_visual or not name.startswith(_CHECKED_PREFIXES) or spec.numpy_dtype.kind != "f":
@@ -329,7 +329,7 @@ def _torch_dtype(dtype: np.dtype) -> torch.dtype:
 def build_cache(
     layout: DatasetLayout, entry: Path, *, tolerance_s: float, rebuild: bool = False
 ) -> None:
-    """Convert ``layout`` into ``entry`` (a cache folder), atomically."""
+    """Convert `layout` into `entry` (a cache folder), atomically."""
     from tqdm.auto import tqdm
 
     if not layout.episodes:
@@ -347,7 +347,7 @@ def build_cache(
 
 
 def _publish(tmp: Path, entry: Path, *, replace: bool) -> None:
-    """Rename ``tmp`` to ``entry``; an existing entry is kept unless ``replace``."""
+    """Rename `tmp` to `entry`; an existing entry is kept unless `replace`."""
     if entry.exists():
         if not replace and (entry / MANIFEST).is_file():
             return
@@ -362,7 +362,7 @@ def _publish(tmp: Path, entry: Path, *, replace: bool) -> None:
 
 
 def read_manifest(entry: Path) -> dict[str, Any] | None:
-    """The manifest of a finished cache entry, or ``None`` when absent or stale."""
+    """The manifest of a finished cache entry, or `None` when absent or stale."""
     try:
         manifest = json.loads((entry / MANIFEST).read_text())
     except (OSError, json.JSONDecodeError):
@@ -371,7 +371,7 @@ def read_manifest(entry: Path) -> dict[str, Any] | None:
 
 
 def load_cache(entry: Path, num_frames: int) -> tuple[TensorDictBase, torch.Tensor]:
-    """Map the stored TensorDict and ``next_index`` of a cache entry."""
+    """Map the stored TensorDict and `next_index` of a cache entry."""
     data = TensorDict.load_memmap(str(entry / "data"))
     next_index = MemoryMappedTensor.from_filename(
         str(entry / "next_index.memmap"), dtype=torch.int64, shape=torch.Size([num_frames])
@@ -380,7 +380,7 @@ def load_cache(entry: Path, num_frames: int) -> tuple[TensorDictBase, torch.Tens
 
 
 def build_dropped(entry: Path, manifest: dict[str, Any], drop: list[int]) -> Path:
-    """Build (once) ``entry/dropped`` holding the rows of the episodes not in ``drop``."""
+    """Build (once) `entry/dropped` holding the rows of the episodes not in `drop`."""
     out = entry / "dropped"
     if read_manifest(out) is not None:
         return out

@@ -1,21 +1,21 @@
 """Convert a robomimic hdf5 dataset to a LeRobot v3.0 dataset.
 
-robomimic's layout (robomimic paper, App. B): ``data/demo_<i>/`` holds ``obs/<key>``,
-``next_obs/<key>``, ``actions``, ``rewards``, ``dones`` and ``states`` (the simulator
-state) per step, ``data.attrs["env_args"]`` the environment's JSON metadata and
-``mask/<filter_key>`` the names of the demos in each filter key (``train``, ``valid``,
-``better``, ``20_percent``, ...). The result has:
+robomimic's layout (robomimic paper, App. B): `data/demo_<i>/` holds `obs/<key>`,
+`next_obs/<key>`, `actions`, `rewards`, `dones` and `states` (the simulator
+state) per step, `data.attrs["env_args"]` the environment's JSON metadata and
+`mask/<filter_key>` the names of the demos in each filter key (`train`, `valid`,
+`better`, `20_percent`, ...). The result has:
 
-* ``observation.<key>`` (float32) for low-dimensional observations and
-  ``observation.images.<key without "_image">`` for image observations;
-* ``action`` (float32), ``next.reward`` (float32), ``next.done`` (bool), ``state``
+* `observation.<key>` (float32) for low-dimensional observations and
+  `observation.images.<key without "_image">` for image observations;
+* `action` (float32), `next.reward` (float32), `next.done` (bool), `state`
   (float64, unchanged);
-* the ``train``/``valid`` masks as the splits and every other mask as a filter key, the
-  parsed ``env_args`` in the sidecar's ``meta``.
+* the `train`/`valid` masks as the splits and every other mask as a filter key, the
+  parsed `env_args` in the sidecar's `meta`.
 
-``next_obs`` is not stored: next observations are rebuilt from the following frame
+`next_obs` is not stored: next observations are rebuilt from the following frame
 (at an episode's last frame the frame's own observation is used instead of robomimic's
-post-terminal ``next_obs``).
+post-terminal `next_obs`).
 """
 
 from __future__ import annotations
@@ -43,9 +43,9 @@ def convert_robomimic(
     video_codec: str = "libx264",
     overwrite: bool = False,
 ) -> Path:
-    """Convert the robomimic file ``in_hdf5`` into the LeRobot dataset ``out_dir``.
+    """Convert the robomimic file `in_hdf5` into the LeRobot dataset `out_dir`.
 
-    Returns ``out_dir``. Raises :class:`DatasetError` when the file does not follow
+    Returns `out_dir`. Raises `DatasetError` when the file does not follow
     robomimic's layout (naming the demo and key at fault).
     """
     import h5py
@@ -110,7 +110,7 @@ def _env_args(data: Any, path: Path) -> dict[str, Any]:
 
 
 def _columns(demo: Any, where: str) -> dict[str, tuple[str, dict[str, Any]]]:
-    """``feature name -> (path inside a demo group, feature spec)`` from one demo."""
+    """`feature name -> (path inside a demo group, feature spec)` from one demo."""
     if "actions" not in demo or "obs" not in demo:
         raise DatasetError(f"{where}: a robomimic demo needs 'actions' and 'obs'")
     out: dict[str, tuple[str, dict[str, Any]]] = {}

@@ -1,10 +1,10 @@
 """Per-episode feature statistics and their aggregation, as LeRobot records them.
 
-For a feature with values ``x`` over the ``n`` frames of an episode: ``min``, ``max``,
-``mean``, ``std`` (population) per dimension and ``count = [n]``. Images are reduced
-per channel over all pixels, scaled to ``[0, 1]`` and shaped ``(C, 1, 1)``. Episodes
-combine by the parallel-variance rule (LeRobot ``aggregate_stats``):
-``mean = Σ n_i mean_i / N`` and ``var = Σ n_i (std_i² + (mean_i − mean)²) / N``.
+For a feature with values `x` over the `n` frames of an episode: `min`, `max`,
+`mean`, `std` (population) per dimension and `count = [n]`. Images are reduced
+per channel over all pixels, scaled to `[0, 1]` and shaped `(C, 1, 1)`. Episodes
+combine by the parallel-variance rule (LeRobot `aggregate_stats`):
+`mean = Σ n_i mean_i / N` and `var = Σ n_i (std_i² + (mean_i − mean)²) / N`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ __all__ = ["feature_stats", "episode_stats", "aggregate_stats"]
 
 
 def _columns_stats(x: np.ndarray) -> dict[str, np.ndarray]:
-    """min / max / mean / population std of each column of the float64 matrix ``x``."""
+    """min / max / mean / population std of each column of the float64 matrix `x`."""
     with np.errstate(invalid="ignore"):  # NaN / inf in the data give NaN statistics
         mean = x.mean(axis=0)
         centred = x - mean
@@ -30,9 +30,9 @@ def _columns_stats(x: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def feature_stats(values: np.ndarray, *, visual: bool = False) -> dict[str, np.ndarray]:
-    """Statistics of one feature over the first axis of ``values``.
+    """Statistics of one feature over the first axis of `values`.
 
-    ``values`` is ``[n, *shape]``; images are ``[n, H, W, C]`` uint8.
+    `values` is `[n, *shape]`; images are `[n, H, W, C]` uint8.
     """
     n = values.shape[0]
     if visual:
@@ -46,7 +46,7 @@ def feature_stats(values: np.ndarray, *, visual: bool = False) -> dict[str, np.n
 
 
 def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
-    """Per-channel statistics of uint8 ``[n, H, W, C]`` frames in ``[0, 1]``, computed
+    """Per-channel statistics of uint8 `[n, H, W, C]` frames in `[0, 1]`, computed
     exactly from each channel's 256-bin histogram."""
     levels = np.arange(256) / 255.0
     stats: dict[str, list[float]] = {"min": [], "max": [], "mean": [], "std": []}
@@ -63,7 +63,7 @@ def _image_stats(frames: np.ndarray) -> dict[str, np.ndarray]:
 
 
 def episode_stats(values: dict[str, np.ndarray], visual: set[str]) -> dict[str, dict[str, np.ndarray]]:
-    """:func:`feature_stats` of every feature of one episode (``[n, *shape]`` arrays).
+    """`feature_stats` of every feature of one episode (`[n, *shape]` arrays).
 
     The non-visual features are reduced together, as the columns of one matrix.
     """
@@ -87,7 +87,7 @@ def episode_stats(values: dict[str, np.ndarray], visual: set[str]) -> dict[str, 
 def aggregate_stats(
     per_episode: Iterable[dict[str, dict[str, np.ndarray]]],
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Combine per-episode statistics ``{feature: {stat: array}}`` into dataset statistics."""
+    """Combine per-episode statistics `{feature: {stat: array}}` into dataset statistics."""
     grouped: dict[str, list[dict[str, np.ndarray]]] = {}
     for stats in per_episode:
         for name, s in stats.items():

@@ -1,10 +1,10 @@
-"""The LeRobot dataset format: ``meta/info.json``, feature specs and the episode layout.
+"""The LeRobot dataset format: `meta/info.json`, feature specs and the episode layout.
 
-A LeRobot dataset folder holds ``meta/info.json`` (``codebase_version``, ``fps``, the
-``features`` with their dtype, shape and names), per-frame parquet files under
-``data/``, episode metadata under ``meta/`` and, for ``video`` features, mp4 files under
-``videos/``. Versions v3.0 (several episodes per file) and v2.1 / v2.0 (one file per
-episode) are supported; both are described by the same :class:`DatasetLayout`.
+A LeRobot dataset folder holds `meta/info.json` (`codebase_version`, `fps`, the
+`features` with their dtype, shape and names), per-frame parquet files under
+`data/`, episode metadata under `meta/` and, for `video` features, mp4 files under
+`videos/`. Versions v3.0 (several episodes per file) and v2.1 / v2.0 (one file per
+episode) are supported; both are described by the same `DatasetLayout`.
 """
 
 from __future__ import annotations
@@ -58,18 +58,18 @@ _CHANNEL_NAMES = ("channel", "channels", "c", "rgb")
 
 @dataclass(frozen=True)
 class FeatureSpec:
-    """One feature of a dataset as declared in ``meta/info.json``.
+    """One feature of a dataset as declared in `meta/info.json`.
 
     Attributes:
-        name: the LeRobot feature name (``"observation.images.front"``).
-        dtype: ``"float32"``, ``"int64"``, ``"bool"``, ... or ``"image"`` / ``"video"`` /
-            ``"string"``.
+        name: the LeRobot feature name (`"observation.images.front"`).
+        dtype: `"float32"`, `"int64"`, `"bool"`, ... or `"image"` / `"video"` /
+            `"string"`.
         shape: the shape of one frame's value. Visual features are always given as
-            ``(height, width, channels)``, whatever order ``info.json`` declares.
-        names: the declared names of the dimensions (list, dict or ``None``).
+            `(height, width, channels)`, whatever order `info.json` declares.
+        names: the declared names of the dimensions (list, dict or `None`).
         key: the TensorDict key the feature is stored under (dots split; the
-            ``episode_index`` column is stored as ``"episode"``).
-        info: extra declared fields (e.g. the ``video.*`` codec info), or ``{}``.
+            `episode_index` column is stored as `"episode"`).
+        info: extra declared fields (e.g. the `video.*` codec info), or `{}`.
     """
 
     name: str
@@ -85,20 +85,20 @@ class FeatureSpec:
 
     @property
     def numpy_dtype(self) -> np.dtype:
-        """The numpy dtype of the stored values (``uint8`` for images and videos)."""
+        """The numpy dtype of the stored values (`uint8` for images and videos)."""
         if self.is_visual:
             return np.dtype(np.uint8)
         return np.dtype(self.dtype)
 
     @property
     def is_scalar(self) -> bool:
-        """Whether the parquet column holds one scalar per row (shape ``()`` or ``(1,)``)."""
+        """Whether the parquet column holds one scalar per row (shape `()` or `(1,)`)."""
         return self.shape in ((), (1,))
 
     @property
     def row_shape(self) -> tuple[int, ...]:
-        """Shape of one row in the TensorDict: ``()`` for the default columns and for
-        shape-``()`` features, the declared shape otherwise."""
+        """Shape of one row in the TensorDict: `()` for the default columns and for
+        shape-`()` features, the declared shape otherwise."""
         if self.name in DEFAULT_FEATURES or self.shape == ():
             return ()
         return self.shape
@@ -111,7 +111,7 @@ class FeatureSpec:
 
 
 def feature_key(name: str) -> NestedKey:
-    """TensorDict key of a feature (``episode_index`` → ``"episode"``, else dots split)."""
+    """TensorDict key of a feature (`episode_index` → `"episode"`, else dots split)."""
     return _KEY_OVERRIDES.get(name, feature_to_key(name))
 
 
@@ -153,7 +153,7 @@ def _hwc(name: str, shape: tuple[int, ...], names: Any, where: str) -> tuple[tup
 
 @dataclass(frozen=True)
 class DatasetInfo:
-    """The parsed ``meta/info.json`` of a dataset."""
+    """The parsed `meta/info.json` of a dataset."""
 
     root: Path
     codebase_version: str
@@ -195,7 +195,7 @@ def read_json(path: Path) -> Any:
 
 
 def read_info(root: str | Path) -> DatasetInfo:
-    """Read and validate ``meta/info.json`` of the dataset folder ``root``."""
+    """Read and validate `meta/info.json` of the dataset folder `root`."""
     root = Path(root)
     path = root / INFO_PATH
     if not path.is_file():
@@ -263,12 +263,12 @@ class EpisodeEntry:
     """Where one episode's rows and video frames are stored.
 
     Attributes:
-        episode_index: the dataset's ``episode_index`` of the episode.
+        episode_index: the dataset's `episode_index` of the episode.
         length: number of frames according to the episode metadata.
         tasks: the episode's task strings.
         data_file: parquet file holding its rows (next to other episodes in v3.0).
-        videos: per video feature, ``(mp4 file, from_timestamp)``: the episode's frame at
-            ``timestamp`` t is the one shown at ``from_timestamp + t`` in the file.
+        videos: per video feature, `(mp4 file, from_timestamp)`: the episode's frame at
+            `timestamp` t is the one shown at `from_timestamp + t` in the file.
     """
 
     episode_index: int
@@ -281,7 +281,7 @@ class EpisodeEntry:
 @dataclass(frozen=True)
 class DatasetLayout:
     """Everything needed to convert a dataset: its info, episodes in storage order
-    (the order of their rows in ``data_files``), tasks and statistics."""
+    (the order of their rows in `data_files`), tasks and statistics."""
 
     info: DatasetInfo
     episodes: list[EpisodeEntry]
@@ -290,7 +290,7 @@ class DatasetLayout:
 
 
 def stats_from_json(raw: Any, where: str) -> dict[str, dict[str, np.ndarray]]:
-    """Cast a ``stats.json``-style ``{feature: {stat: nested list}}`` to numpy arrays."""
+    """Cast a `stats.json`-style `{feature: {stat: nested list}}` to numpy arrays."""
     if not isinstance(raw, dict):
         raise DatasetError(f"{where}: expected an object of per-feature statistics")
     out: dict[str, dict[str, np.ndarray]] = {}
@@ -308,5 +308,5 @@ def stats_from_json(raw: Any, where: str) -> dict[str, dict[str, np.ndarray]]:
 
 
 def stats_to_json(stats: dict[str, dict[str, np.ndarray]]) -> dict[str, dict[str, Any]]:
-    """Inverse of :func:`stats_from_json` (arrays to nested lists)."""
+    """Inverse of `stats_from_json` (arrays to nested lists)."""
     return {name: {k: np.asarray(v).tolist() for k, v in s.items()} for name, s in stats.items()}

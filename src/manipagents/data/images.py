@@ -1,4 +1,4 @@
-"""PNG images as LeRobot stores them in parquet (``image`` features)."""
+"""PNG images as LeRobot stores them in parquet (`image` features)."""
 
 from __future__ import annotations
 
@@ -39,10 +39,10 @@ def decode_image_column(
     where: Callable[[int], str],
     threads: int = 2,
 ) -> None:
-    """Decode a column of ``{bytes, path}`` structs into ``out`` (``[n, H, W, C]`` uint8).
+    """Decode a column of `{bytes, path}` structs into `out` (`[n, H, W, C]` uint8).
 
-    A struct without bytes is read from ``path`` relative to ``base`` (the dataset root).
-    ``where(i)`` names row ``i`` in error messages.
+    A struct without bytes is read from `path` relative to `base` (the dataset root).
+    `where(i)` names row `i` in error messages.
     """
     if isinstance(column, pa.ChunkedArray):
         column = column.combine_chunks()
@@ -72,7 +72,7 @@ def decode_image_column(
 
 
 def encode_png_column(frames: np.ndarray, *, compress_level: int = 1) -> pa.Array:
-    """Encode ``[n, H, W, C]`` uint8 frames as LeRobot's ``{bytes, path}`` PNG structs."""
+    """Encode `[n, H, W, C]` uint8 frames as LeRobot's `{bytes, path}` PNG structs."""
     from PIL import Image
 
     blobs = []

@@ -1,7 +1,7 @@
 """Mapping between LeRobot feature names and nested TensorDict keys.
 
-``observation.state`` ↔ ``("observation", "state")``; ``next.reward`` ↔
-``("next", "reward")``. Single-part names stay plain strings (``"action"``).
+`observation.state` ↔ `("observation", "state")`; `next.reward` ↔
+`("next", "reward")`. Single-part names stay plain strings (`"action"`).
 """
 
 from __future__ import annotations

@@ -1,10 +1,10 @@
 """Dataset statistics and invertible normalisers built from them.
 
-Observations are standardised, ``x̂ = (x - mean) / std``; actions are mapped from their
-dataset range to ``[-1, 1]``, ``â = 2 (a - min) / (max - min) - 1``. A
-:class:`Normalizer` is an ``nn.Module`` whose statistics are buffers, so it is saved in
+Observations are standardised, `x̂ = (x - mean) / std`; actions are mapped from their
+dataset range to `[-1, 1]`, `â = 2 (a - min) / (max - min) - 1`. A
+`Normalizer` is an `nn.Module` whose statistics are buffers, so it is saved in
 checkpoints with the policy, runs as a replay-buffer transform and wraps a policy at
-rollout time (:meth:`Normalizer.inverse` maps actions back to the env's range).
+rollout time (`Normalizer.inverse` maps actions back to the env's range).
 """
 
 from __future__ import annotations
@@ -30,10 +30,10 @@ _MIN_SCALE = 1e-6
 def compute_stats(
     data: TensorDictBase, keys: Iterable[NestedKey], *, chunk_size: int = 65536
 ) -> dict[str, dict[str, np.ndarray]]:
-    """Per-feature ``mean``/``std``/``min``/``max``/``count`` over the leading dim of ``data``.
+    """Per-feature `mean`/`std`/`min`/`max`/`count` over the leading dim of `data`.
 
-    Streams ``data`` in chunks (it may be a memory-mapped dataset larger than RAM) and
-    accumulates in float64. Returns LeRobot's ``stats.json`` layout keyed by feature name.
+    Streams `data` in chunks (it may be a memory-mapped dataset larger than RAM) and
+    accumulates in float64. Returns LeRobot's `stats.json` layout keyed by feature name.
     """
     stats: dict[str, dict[str, np.ndarray]] = {}
     n = data.shape[0]
@@ -65,15 +65,15 @@ class Normalizer(nn.Module):
     """Normalise chosen TensorDict entries in place, and invert it.
 
     Args:
-        stats: LeRobot-style statistics ``{feature_name: {"mean", "std", "min", "max"}}``
-            (e.g. ``source.stats``).
-        modes: ``{feature_name_or_key: "mean_std" | "min_max"}``.
+        stats: LeRobot-style statistics `{feature_name: {"mean", "std", "min", "max"}}`
+            (e.g. `source.stats`).
+        modes: `{feature_name_or_key: "mean_std" | "min_max"}`.
         extra_prefixes: nested prefixes under which the same features are normalised too
-            (by default next observations and goals: ``("next",)``, ``("goal",)``), so
+            (by default next observations and goals: `("next",)`, `("goal",)`), so
             a transition or subgoal batch is normalised consistently.
 
-    ``mean_std`` maps ``x`` to ``(x - mean) / std``; ``min_max`` maps ``[min, max]`` to
-    ``[-1, 1]``. Scales below 1e-6 (constant features) are replaced by 1.
+    `mean_std` maps `x` to `(x - mean) / std`; `min_max` maps `[min, max]` to
+    `[-1, 1]`. Scales below 1e-6 (constant features) are replaced by 1.
 
     >>> import numpy as np, torch
     >>> from tensordict import TensorDict
@@ -133,7 +133,7 @@ class Normalizer(nn.Module):
                 yield full
 
     def forward(self, td: TensorDictBase) -> TensorDictBase:
-        """Normalise every configured entry of ``td`` (and its next/goal copies)."""
+        """Normalise every configured entry of `td` (and its next/goal copies)."""
         for key, shift, scale in self._affine():
             for target in self._targets(td, key):
                 value = td.get(target)
@@ -141,7 +141,7 @@ class Normalizer(nn.Module):
         return td
 
     def inverse(self, td: TensorDictBase) -> TensorDictBase:
-        """Undo :meth:`forward` (e.g. map a policy's ``[-1, 1]`` action to the env's range)."""
+        """Undo `forward` (e.g. map a policy's `[-1, 1]` action to the env's range)."""
         for key, shift, scale in self._affine():
             for target in self._targets(td, key):
                 td.set(target, td.get(target) * scale + shift)

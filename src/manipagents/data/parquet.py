@@ -1,8 +1,8 @@
 """Arrow columns ↔ numpy arrays for LeRobot features.
 
-LeRobot stores a feature of shape ``(1,)`` as one scalar per row, a vector as a
-(fixed-size) list, a ``d``-dimensional array as ``d`` nested lists and an ``image``
-feature as a struct ``{"bytes": PNG bytes, "path": file name}``.
+LeRobot stores a feature of shape `(1,)` as one scalar per row, a vector as a
+(fixed-size) list, a `d`-dimensional array as `d` nested lists and an `image`
+feature as a struct `{"bytes": PNG bytes, "path": file name}`.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ def _expected_depths(spec: FeatureSpec) -> tuple[int, ...]:
 
 
 def check_schema(schema: pa.Schema, features: dict[str, FeatureSpec], path: Path) -> None:
-    """Check that every column feature is present in ``schema`` with its declared
+    """Check that every column feature is present in `schema` with its declared
     dtype and number of dimensions (vector lengths are checked when reading)."""
     for name, spec in features.items():
         if spec.dtype in ("video", "string"):
@@ -73,7 +73,7 @@ def check_schema(schema: pa.Schema, features: dict[str, FeatureSpec], path: Path
 
 
 def column_to_numpy(arr: pa.Array | pa.ChunkedArray, spec: FeatureSpec, path: Path) -> np.ndarray:
-    """Decode a non-image column to a numpy array of shape ``[n, *spec.row_shape]``."""
+    """Decode a non-image column to a numpy array of shape `[n, *spec.row_shape]`."""
     if isinstance(arr, pa.ChunkedArray):
         arr = arr.combine_chunks()
     n = len(arr)
@@ -105,7 +105,7 @@ def column_to_numpy(arr: pa.Array | pa.ChunkedArray, spec: FeatureSpec, path: Pa
 
 
 def arrow_type(spec: FeatureSpec) -> pa.DataType:
-    """The column type LeRobot uses for a feature (scalars for shape ``(1,)``)."""
+    """The column type LeRobot uses for a feature (scalars for shape `(1,)`)."""
     if spec.dtype == "image":
         return IMAGE_TYPE
     t = pa.from_numpy_dtype(spec.numpy_dtype)
@@ -116,7 +116,7 @@ def arrow_type(spec: FeatureSpec) -> pa.DataType:
 
 
 def numpy_to_arrow(values: np.ndarray, spec: FeatureSpec) -> pa.Array:
-    """Encode ``values`` of shape ``[n, *shape]`` as the column type of :func:`arrow_type`."""
+    """Encode `values` of shape `[n, *shape]` as the column type of `arrow_type`."""
     values = np.ascontiguousarray(values, dtype=spec.numpy_dtype)
     n = values.shape[0]
     if spec.is_scalar:

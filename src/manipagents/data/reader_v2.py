@@ -1,13 +1,13 @@
 """Layout of a LeRobot v2.1 / v2.0 dataset (one parquet and one mp4 per episode).
 
-* ``data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet`` (``data_path``
-  in ``info.json``), with ``episode_chunk = episode_index // chunks_size``;
-* ``videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4``
-  (``video_path``); an episode's frame at ``timestamp`` t is shown at t in its file;
-* ``meta/episodes.jsonl`` (``{"episode_index", "tasks", "length"}`` per line),
-  ``meta/tasks.jsonl`` (``{"task_index", "task"}``);
-* statistics in ``meta/episodes_stats.jsonl`` (v2.1, per episode, aggregated here) or
-  ``meta/stats.json`` (v2.0).
+* `data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet` (`data_path`
+  in `info.json`), with `episode_chunk = episode_index // chunks_size`;
+* `videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4`
+  (`video_path`); an episode's frame at `timestamp` t is shown at t in its file;
+* `meta/episodes.jsonl` (`{"episode_index", "tasks", "length"}` per line),
+  `meta/tasks.jsonl` (`{"task_index", "task"}`);
+* statistics in `meta/episodes_stats.jsonl` (v2.1, per episode, aggregated here) or
+  `meta/stats.json` (v2.0).
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def read_jsonl(path: Path, schema: Schema) -> list[dict[str, Any]]:
 
 
 def read_layout_v2(info: DatasetInfo) -> DatasetLayout:
-    """Read the episode metadata of a v2.x dataset and check it against ``info.json``."""
+    """Read the episode metadata of a v2.x dataset and check it against `info.json`."""
     root = info.root
     items = sorted(read_jsonl(root / EPISODES_PATH, EPISODE_LINE_SCHEMA),
                    key=lambda x: x["episode_index"])

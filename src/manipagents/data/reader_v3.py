@@ -1,12 +1,12 @@
 """Layout of a LeRobot v3.0 dataset (what lerobot >= 0.4 writes).
 
-* ``data/chunk-XXX/file-XXX.parquet``: the rows of several consecutive episodes;
-* ``meta/episodes/chunk-XXX/file-XXX.parquet``: one row per episode with its
-  ``length``, ``tasks``, ``data/chunk_index``, ``data/file_index``,
-  ``dataset_from_index``/``dataset_to_index`` and, per video feature ``k``,
-  ``videos/k/chunk_index``, ``videos/k/file_index`` and ``videos/k/from_timestamp``;
-* ``meta/tasks.parquet`` (task strings, as the pandas index, and ``task_index``);
-* ``meta/stats.json``; ``videos/k/chunk-XXX/file-XXX.mp4``.
+* `data/chunk-XXX/file-XXX.parquet`: the rows of several consecutive episodes;
+* `meta/episodes/chunk-XXX/file-XXX.parquet`: one row per episode with its
+  `length`, `tasks`, `data/chunk_index`, `data/file_index`,
+  `dataset_from_index`/`dataset_to_index` and, per video feature `k`,
+  `videos/k/chunk_index`, `videos/k/file_index` and `videos/k/from_timestamp`;
+* `meta/tasks.parquet` (task strings, as the pandas index, and `task_index`);
+* `meta/stats.json`; `videos/k/chunk-XXX/file-XXX.mp4`.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ log = logging.getLogger(__name__)
 
 
 def read_layout_v3(info: DatasetInfo) -> DatasetLayout:
-    """Read the episode metadata of a v3.0 dataset and check it against ``info.json``."""
+    """Read the episode metadata of a v3.0 dataset and check it against `info.json`."""
     root = info.root
     schema = {c: Field(NON_NEGATIVE_INT) for c in _EPISODE_COLUMNS}
     for key in info.video_features:
@@ -133,7 +133,7 @@ def _check_files(episodes: list[EpisodeEntry], info: DatasetInfo) -> None:
 
 
 def read_tasks_parquet(path: Path) -> dict[int, str]:
-    """``task_index -> task`` from ``meta/tasks.parquet`` (task strings in the pandas index)."""
+    """`task_index -> task` from `meta/tasks.parquet` (task strings in the pandas index)."""
     if not path.is_file():
         raise DatasetError(f"{path}: missing; expected the task table of a v3.0 dataset")
     with reading(path, "the task table"):

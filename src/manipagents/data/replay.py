@@ -1,19 +1,19 @@
 """Replay buffers over LeRobot datasets that sample what each algorithm needs.
 
-A buffer is a plain :class:`torchrl.data.TensorDictReplayBuffer` made of two parts:
+A buffer is a plain `torchrl.data.TensorDictReplayBuffer` made of two parts:
 
-* :class:`EpisodeSampler` draws *anchor* frames ``t`` uniformly among the frames of the
+* `EpisodeSampler` draws *anchor* frames `t` uniformly among the frames of the
   selected episodes (a split and/or a filter key);
-* :class:`EpisodeStorage` (a :class:`~torchrl.data.TensorStorage` over the dataset's
+* `EpisodeStorage` (a `TensorStorage` over the dataset's
   memory-mapped TensorDict) turns each anchor into the sample an algorithm consumes, in
-  one vectorised gather: a frame, a window ``t - frame_stack + 1 .. t + seq_len - 1``
+  one vectorised gather: a frame, a window `t - frame_stack + 1 .. t + seq_len - 1`
   clamped to the episode and padded by repeating the edge frame (robomimic's
-  ``SequenceDataset`` convention, also LeRobot's ``delta_timestamps`` one), a subgoal
-  ``goal_horizon`` steps ahead, or an n-step transition.
+  `SequenceDataset` convention, also LeRobot's `delta_timestamps` one), a subgoal
+  `goal_horizon` steps ahead, or an n-step transition.
 
-``batch_size`` always counts samples: ``batch_size=100, kind="sequence"`` gives 100
-windows of ``seq_len`` steps, a ``[100, seq_len]`` TensorDict (robomimic's meaning, not
-the number of frames as in TorchRL's ``SliceSampler``).
+`batch_size` always counts samples: `batch_size=100, kind="sequence"` gives 100
+windows of `seq_len` steps, a `[100, seq_len]` TensorDict (robomimic's meaning, not
+the number of frames as in TorchRL's `SliceSampler`).
 """
 
 from __future__ import annotations
@@ -38,20 +38,20 @@ _KINDS = ("step", "transition", "sequence", "subgoal")
 
 @dataclass(frozen=True)
 class SampleSpec:
-    """What one sample is, relative to its anchor frame ``t``.
+    """What one sample is, relative to its anchor frame `t`.
 
     Attributes:
-        kind: ``"step"`` (the frame), ``"transition"`` (``(s, a, r, s', done)``, optionally
-            n-step), ``"sequence"`` (a window) or ``"subgoal"`` (a window plus the
-            observation ``goal_horizon`` steps after ``t`` under ``("goal", "observation")``).
+        kind: `"step"` (the frame), `"transition"` (`(s, a, r, s', done)`, optionally
+            n-step), `"sequence"` (a window) or `"subgoal"` (a window plus the
+            observation `goal_horizon` steps after `t` under `("goal", "observation")`).
         seq_len: window length after the anchor (the anchor included).
         frame_stack: number of frames of history up to and including the anchor; the
-            window then holds ``frame_stack - 1 + seq_len`` steps.
-        goal_horizon: subgoal distance H (``kind="subgoal"``), clamped to the episode end.
-        n_step: transition horizon n; the reward becomes ``sum_k gamma^k r_{t+k}`` up to the
-            first done or the episode end, ``("next", "observation")`` the observation after
-            the last included step and ``("next", "discount")`` holds ``gamma^k`` for the k
-            steps included (only written when ``n_step > 1``).
+            window then holds `frame_stack - 1 + seq_len` steps.
+        goal_horizon: subgoal distance H (`kind="subgoal"`), clamped to the episode end.
+        n_step: transition horizon n; the reward becomes `sum_k gamma^k r_{t+k}` up to the
+            first done or the episode end, `("next", "observation")` the observation after
+            the last included step and `("next", "discount")` holds `gamma^k` for the k
+            steps included (only written when `n_step > 1`).
         gamma: discount of the n-step return.
     """
 
@@ -76,13 +76,13 @@ class EpisodeSampler(Sampler):
     """Uniform sampler over the frames of a fixed set of episodes.
 
     Every frame of the selected episodes is an equally likely anchor (robomimic samples
-    windows the same way, with ``pad_seq_length=True``).
+    windows the same way, with `pad_seq_length=True`).
 
     Args:
         episode_starts: first storage row of every episode of the dataset.
         episode_lengths: number of frames of every episode.
         episodes: positions of the episodes to sample from.
-        generator: optional :class:`torch.Generator` for reproducible sampling.
+        generator: optional `torch.Generator` for reproducible sampling.
     """
 
     def __init__(
@@ -127,12 +127,12 @@ class EpisodeStorage(TensorStorage):
     """A read-only storage that turns anchor frames into windows, subgoals or transitions.
 
     Args:
-        data: the dataset as a flat ``[num_frames]`` TensorDict (e.g. memory-mapped).
-        episode_starts / episode_lengths: episode bounds in rows of ``data``.
-        spec: the :class:`SampleSpec` each anchor is expanded to.
-        next_index: optional ``[num_frames]`` row of the next frame within the episode
+        data: the dataset as a flat `[num_frames]` TensorDict (e.g. memory-mapped).
+        episode_starts / episode_lengths: episode bounds in rows of `data`.
+        spec: the `SampleSpec` each anchor is expanded to.
+        next_index: optional `[num_frames]` row of the next frame within the episode
             (the frame itself at an episode's end), used to gather next observations
-            that ``data`` does not hold under ``("next", "observation")`` (e.g. images).
+            that `data` does not hold under `("next", "observation")` (e.g. images).
     """
 
     def __init__(
@@ -244,21 +244,21 @@ def make_replay_buffer(
     seed: int | None = None,
     prefetch: int | None = None,
 ) -> TensorDictReplayBuffer:
-    """Build a TorchRL replay buffer that samples ``kind`` batches from ``source``.
+    """Build a TorchRL replay buffer that samples `kind` batches from `source`.
 
     Args:
-        source: a :class:`~manipagents.data.LeRobotSource` (from :func:`load_lerobot`).
-        kind: ``"step"`` → ``[B]`` frames (BC, BC-GMM); ``"transition"`` → ``[B]``
-            ``(s, a, r, s', done)`` with optional n-step returns (BCQ, CQL);
-            ``"sequence"`` → ``[B, frame_stack - 1 + seq_len]`` windows padded by
-            repeating the edge frame, with ``"mask"`` (True on real steps), ``"is_pad"``
-            and ``"is_init"`` (window starts) (BC-RNN); ``"subgoal"`` → sequences plus
-            ``("goal", "observation", ...)``, the observation ``goal_horizon`` steps after
+        source: a [`LeRobotSource`][manipagents.data.LeRobotSource] (from `load_lerobot`).
+        kind: `"step"` → `[B]` frames (BC, BC-GMM); `"transition"` → `[B]`
+            `(s, a, r, s', done)` with optional n-step returns (BCQ, CQL);
+            `"sequence"` → `[B, frame_stack - 1 + seq_len]` windows padded by
+            repeating the edge frame, with `"mask"` (True on real steps), `"is_pad"`
+            and `"is_init"` (window starts) (BC-RNN); `"subgoal"` → sequences plus
+            `("goal", "observation", ...)`, the observation `goal_horizon` steps after
             the anchor clamped to the episode's last frame (HBC, IRIS).
         batch_size: number of samples (windows for sequence kinds) per batch.
-        seq_len / frame_stack / goal_horizon / n_step / gamma: see :class:`SampleSpec`.
-        split: ``"train"``, ``"valid"`` or None (all episodes).
-        filter_key: a named subset of episodes (``source.filter_keys``).
+        seq_len / frame_stack / goal_horizon / n_step / gamma: see `SampleSpec`.
+        split: `"train"`, `"valid"` or None (all episodes).
+        filter_key: a named subset of episodes (`source.filter_keys`).
         keys: restrict the sampled entries to these keys (faster); the bookkeeping keys
             the sampler needs are always kept.
         device: move batches to this device (pinned, non-blocking copies on CUDA).
@@ -311,7 +311,7 @@ def make_replay_buffer(
 
 
 def select_episodes(source: Any, *, split: str | None = None, filter_key: str | None = None) -> list[int]:
-    """Positions of the episodes in ``split`` ∩ ``filter_key`` (all episodes for None)."""
+    """Positions of the episodes in `split` ∩ `filter_key` (all episodes for None)."""
     chosen = set(range(source.num_episodes))
     for name, groups, what in ((split, source.splits, "split"), (filter_key, source.filter_keys, "filter key")):
         if name is None:
@@ -345,7 +345,7 @@ def _select(data: TensorDictBase, keys: Sequence[NestedKey]) -> TensorDictBase:
 
 
 def _ranges(lengths: torch.Tensor) -> torch.Tensor:
-    """``[0..l0-1, 0..l1-1, ...]`` for a tensor of lengths."""
+    """`[0..l0-1, 0..l1-1, ...]` for a tensor of lengths."""
     total = int(lengths.sum())
     starts = torch.cumsum(lengths, 0) - lengths
     return torch.arange(total) - torch.repeat_interleave(starts, lengths)

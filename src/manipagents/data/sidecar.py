@@ -1,14 +1,16 @@
-"""The ``meta/manipagents.json`` sidecar and LeRobot's ``info.json`` ``splits``.
+"""The `meta/manipagents.json` sidecar and LeRobot's `info.json` `splits`.
 
-The sidecar (which LeRobot ignores) holds what LeRobot has no place for::
+The sidecar (which LeRobot ignores) holds what LeRobot has no place for:
 
-    {"splits": {"train": [0, 2, ...], "valid": [1, ...]},   # episode positions
-     "filter_keys": {"better": [...], "20_percent": [...]},
-     "episode_info": [{...}, ...],                           # one dict per episode
-     "meta": {...}}                                          # env metadata and such
+```python
+{"splits": {"train": [0, 2, ...], "valid": [1, ...]},   # episode positions
+ "filter_keys": {"better": [...], "20_percent": [...]},
+ "episode_info": [{...}, ...],                           # one dict per episode
+ "meta": {...}}                                          # env metadata and such
+```
 
-Episode positions are ``0..E-1`` in storage order. LeRobot's own ``splits`` in
-``info.json`` are ``{"name": "start:end"}`` ranges of ``episode_index`` (lists of
+Episode positions are `0..E-1` in storage order. LeRobot's own `splits` in
+`info.json` are `{"name": "start:end"}` ranges of `episode_index` (lists of
 indices are accepted too).
 """
 
@@ -29,7 +31,7 @@ SIDECAR_PATH = "meta/manipagents.json"
 
 
 def read_sidecar(root: Path, num_episodes: int) -> dict[str, Any] | None:
-    """The validated sidecar of ``root``, or ``None`` when the dataset has none."""
+    """The validated sidecar of `root`, or `None` when the dataset has none."""
     path = root / SIDECAR_PATH
     if not path.is_file():
         return None
@@ -91,7 +93,7 @@ def _jsonable(value: Any) -> Any:
 
 
 def parse_info_splits(raw: Any, episode_ids: Sequence[int], where: str) -> dict[str, list[int]] | None:
-    """Positions of LeRobot's ``info.json`` splits, or ``None`` when they say no more than
+    """Positions of LeRobot's `info.json` splits, or `None` when they say no more than
     "every episode is in train" (so a split must be computed)."""
     if not isinstance(raw, dict) or not raw:
         return None

@@ -39,25 +39,25 @@ log = logging.getLogger(__name__)
 class LeRobotSource:
     """A converted dataset: metadata plus its frames as one memory-mapped TensorDict.
 
-    Build it with :func:`load_lerobot`. Episode positions ``0..num_episodes-1`` follow
-    the storage order; ``episode_ids[i]`` is the dataset's ``episode_index`` of
-    position ``i``.
+    Build it with `load_lerobot`. Episode positions `0..num_episodes-1` follow
+    the storage order; `episode_ids[i]` is the dataset's `episode_index` of
+    position `i`.
 
     Attributes:
         root, codebase_version, fps, robot_type, num_episodes, num_frames: as named.
-        features: ``name -> FeatureSpec`` (visual shapes are ``(H, W, C)``).
-        tasks: ``task_index -> task``.
-        stats: ``feature name -> {"mean", "std", "min", "max", "count", ...}`` arrays, from
-            ``meta/stats.json`` (or the aggregated ``episodes_stats.jsonl`` of v2.1).
+        features: `name -> FeatureSpec` (visual shapes are `(H, W, C)`).
+        tasks: `task_index -> task`.
+        stats: `feature name -> {"mean", "std", "min", "max", "count", ...}` arrays, from
+            `meta/stats.json` (or the aggregated `episodes_stats.jsonl` of v2.1).
         episode_starts / episode_lengths: first row and number of frames per episode.
-        episode_ids: ``episode_index`` per position.
+        episode_ids: `episode_index` per position.
         splits / filter_keys: named lists of episode positions.
-        episode_info: one dict of extras per episode (``{}`` for foreign datasets).
-        meta: dataset-level extras from the sidecar (``{}`` for foreign datasets, apart from
-            ``split_seed`` when the split had to be computed).
-        next_index: ``[num_frames]`` row of each frame's successor in its episode (the
+        episode_info: one dict of extras per episode (`{}` for foreign datasets).
+        meta: dataset-level extras from the sidecar (`{}` for foreign datasets, apart from
+            `split_seed` when the split had to be computed).
+        next_index: `[num_frames]` row of each frame's successor in its episode (the
             frame itself at the last frame), for building next image observations.
-        dropped_episodes: ``episode_index`` of episodes left out by ``on_invalid="drop"``.
+        dropped_episodes: `episode_index` of episodes left out by `on_invalid="drop"`.
         cache_path: the folder holding the converted storage.
     """
 
@@ -115,14 +115,14 @@ class LeRobotSource:
         self.splits: dict[str, list[int]] = splits
 
     def as_tensordict(self) -> TensorDictBase:
-        """The whole dataset as a flat ``[num_frames]`` memory-mapped TensorDict.
+        """The whole dataset as a flat `[num_frames]` memory-mapped TensorDict.
 
         Treat it as read-only: writing to it writes to the cache on disk.
         """
         return self._data
 
     def episode(self, i: int) -> TensorDictBase:
-        """The rows of the episode at position ``i``."""
+        """The rows of the episode at position `i`."""
         if not -self.num_episodes <= i < self.num_episodes:
             raise IndexError(f"episode position {i} out of range for {self.num_episodes} episodes")
         start, length = int(self.episode_starts[i]), int(self.episode_lengths[i])
@@ -147,19 +147,19 @@ def load_lerobot(
     rebuild: bool = False,
     tolerance_s: float = 1e-4,
 ) -> LeRobotSource:
-    """Open the LeRobot dataset folder ``root`` (format v3.0, v2.1 or v2.0).
+    """Open the LeRobot dataset folder `root` (format v3.0, v2.1 or v2.0).
 
-    The first open converts the dataset into memory-mapped storage under ``cache_dir``
-    (default ``$MANIPAGENTS_CACHE``, else the user cache dir); later opens of the same
+    The first open converts the dataset into memory-mapped storage under `cache_dir`
+    (default `$MANIPAGENTS_CACHE`, else the user cache dir); later opens of the same
     content map it without decoding anything.
 
     Args:
-        root: the dataset folder (``meta/info.json``, ``data/``, ...). Never downloads.
+        root: the dataset folder (`meta/info.json`, `data/`, ...). Never downloads.
         cache_dir: where converted datasets are kept.
         on_invalid: what to do with episodes holding NaN or inf in an action or
-            observation: ``"error"`` raises :class:`DatasetError` naming them, ``"drop"``
+            observation: `"error"` raises `DatasetError` naming them, `"drop"`
             leaves them out and logs which (positions then count the kept episodes).
-        video_backend: ``"pyav"`` (the only backend).
+        video_backend: `"pyav"` (the only backend).
         rebuild: convert again even when a cached conversion exists.
         tolerance_s: how far (s) a video frame's time may be from a row's timestamp.
 

@@ -1,7 +1,7 @@
 """Deterministic train/validation splits by episode, stratified within groups.
 
 robomimic App. B.1: 10% of the episodes of *each* operator are held out, so the split
-is drawn per filter group (e.g. ``better``/``okay``/``worse``) rather than globally.
+is drawn per filter group (e.g. `better`/`okay`/`worse`) rather than globally.
 """
 
 from __future__ import annotations
@@ -20,12 +20,12 @@ def make_splits(
     valid_fraction: float = 0.1,
     seed: int = 0,
 ) -> dict[str, list[int]]:
-    """Split episode indices ``0..num_episodes-1`` into ``{"train": [...], "valid": [...]}``.
+    """Split episode indices `0..num_episodes-1` into `{"train": [...], "valid": [...]}`.
 
-    Each group in ``groups`` (disjoint lists of episode indices) contributes
-    ``round(valid_fraction * len(group))`` validation episodes (at least one when the
+    Each group in `groups` (disjoint lists of episode indices) contributes
+    `round(valid_fraction * len(group))` validation episodes (at least one when the
     group has two or more episodes); episodes in no group form one extra group. The same
-    ``seed`` always gives the same split.
+    `seed` always gives the same split.
     """
     if not 0.0 <= valid_fraction < 1.0:
         raise ValueError(f"valid_fraction must be in [0, 1), got {valid_fraction}")

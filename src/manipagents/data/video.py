@@ -1,9 +1,9 @@
 """Video features through PyAV: frames located by timestamp, and mp4 encoding.
 
-A LeRobot ``video`` feature stores an episode's frames in an mp4 file; the frame of a
+A LeRobot `video` feature stores an episode's frames in an mp4 file; the frame of a
 row is the decoded frame whose presentation time is nearest to the row's timestamp
-(``from_timestamp + timestamp`` in v3.0), and it must lie within ``tolerance_s``
-(LeRobot's default ``1e-4`` s) of it.
+(`from_timestamp + timestamp` in v3.0), and it must lie within `tolerance_s`
+(LeRobot's default `1e-4` s) of it.
 """
 
 from __future__ import annotations
@@ -32,12 +32,12 @@ def decode_at_timestamps(
     tolerance_s: float = DEFAULT_TOLERANCE_S,
     where: Callable[[int], str] = str,
 ) -> None:
-    """Decode ``path`` once, front to back, and hand each query its nearest frame.
+    """Decode `path` once, front to back, and hand each query its nearest frame.
 
-    ``write(i, frame)`` receives the ``[H, W, C]`` uint8 frame nearest to
-    ``timestamps[i]`` (seconds). Raises :class:`DatasetError` naming ``where(i)`` when
-    that frame is farther than ``tolerance_s``, or when a frame's size differs from
-    ``shape``.
+    `write(i, frame)` receives the `[H, W, C]` uint8 frame nearest to
+    `timestamps[i]` (seconds). Raises `DatasetError` naming `where(i)` when
+    that frame is farther than `tolerance_s`, or when a frame's size differs from
+    `shape`.
     """
     import av
 
@@ -99,10 +99,10 @@ def _to_array(frame, fmt: str, shape: tuple[int, int, int], path: Path) -> np.nd
 
 
 class VideoEncoder:
-    """Append ``[T, H, W, C]`` uint8 frames to one mp4 stream at a constant ``fps``.
+    """Append `[T, H, W, C]` uint8 frames to one mp4 stream at a constant `fps`.
 
-    Frame ``k`` of the file is shown at exactly ``k / fps`` seconds. The defaults follow
-    LeRobot's encoder (``yuv420p``, GOP 2, CRF 30); ``options`` overrides codec options.
+    Frame `k` of the file is shown at exactly `k / fps` seconds. The defaults follow
+    LeRobot's encoder (`yuv420p`, GOP 2, CRF 30); `options` overrides codec options.
     """
 
     def __init__(
@@ -155,7 +155,7 @@ class VideoEncoder:
 
 
 def video_info(path: Path) -> dict:
-    """The ``info`` block LeRobot records for a video feature in ``meta/info.json``."""
+    """The `info` block LeRobot records for a video feature in `meta/info.json`."""
     import av
 
     with av.open(str(path)) as container:

@@ -1,4 +1,4 @@
-"""Write episodes as a LeRobot v3.0 dataset that lerobot's ``LeRobotDataset`` loads.
+"""Write episodes as a LeRobot v3.0 dataset that lerobot's `LeRobotDataset` loads.
 
 >>> import pathlib, tempfile
 >>> import numpy as np
@@ -13,8 +13,8 @@ True
 
 Episodes are written as they are added (parquet row groups of a few episodes, frames
 appended to one mp4 stream per video feature), so memory holds about one episode at a
-time. The dataset is assembled in a hidden folder next to ``root`` and renamed into
-place by :meth:`LeRobotWriter.finalize`, which also records the SHA-256 of every file in
+time. The dataset is assembled in a hidden folder next to `root` and renamed into
+place by `LeRobotWriter.finalize`, which also records the SHA-256 of every file in
 `meta/checksums.json` (see `manipagents.data.checksums`), so a damaged file is found
 when the dataset is opened instead of loading with wrong values.
 """
@@ -54,17 +54,17 @@ class LeRobotWriter:
 
     Args:
         root: the dataset folder to create.
-        fps: frames per second (timestamps are ``frame_index / fps``).
-        features: ``name -> {"dtype", "shape", "names"}`` in LeRobot's convention, e.g.
-            ``"observation.images.agentview": {"dtype": "video", "shape": (84, 84, 3)}``.
-            The default columns (``timestamp``, ``frame_index``, ``episode_index``,
-            ``index``, ``task_index``) are added by the writer.
-        robot_type: recorded in ``info.json``.
-        image_mode: how every visual feature is stored: ``"video"`` (mp4, lossy) or
-            ``"image"`` (PNG in parquet, lossless).
-        video_codec: a PyAV encoder name (``"libx264"``, ``"libsvtav1"``, ...).
-        video_options: encoder options overriding LeRobot's ``{"g": "2", "crf": "30"}``.
-        overwrite: replace an existing dataset at ``root`` when finalizing.
+        fps: frames per second (timestamps are `frame_index / fps`).
+        features: `name -> {"dtype", "shape", "names"}` in LeRobot's convention, e.g.
+            `"observation.images.agentview": {"dtype": "video", "shape": (84, 84, 3)}`.
+            The default columns (`timestamp`, `frame_index`, `episode_index`,
+            `index`, `task_index`) are added by the writer.
+        robot_type: recorded in `info.json`.
+        image_mode: how every visual feature is stored: `"video"` (mp4, lossy) or
+            `"image"` (PNG in parquet, lossless).
+        video_codec: a PyAV encoder name (`"libx264"`, `"libsvtav1"`, ...).
+        video_options: encoder options overriding LeRobot's `{"g": "2", "crf": "30"}`.
+        overwrite: replace an existing dataset at `root` when finalizing.
         data_file_size_mb / video_file_size_mb: start a new file once one grows past this.
     """
 
@@ -146,12 +146,12 @@ class LeRobotWriter:
         """Write one episode.
 
         Args:
-            frames: a TensorDict ``[T]`` holding every declared feature at its nested key
-                (``("observation", "state")``; other entries are ignored), or a mapping
-                ``feature name -> array [T, *shape]``. Visual features are uint8
-                ``[T, H, W, 3]``.
+            frames: a TensorDict `[T]` holding every declared feature at its nested key
+                (`("observation", "state")`; other entries are ignored), or a mapping
+                `feature name -> array [T, *shape]`. Visual features are uint8
+                `[T, H, W, 3]`.
             task: the task string of the episode.
-            info: extras kept for this episode in ``meta/manipagents.json``.
+            info: extras kept for this episode in `meta/manipagents.json`.
         """
         if self._finalized:
             raise RuntimeError("the writer is finalized; create a new one to write more episodes")
@@ -269,15 +269,15 @@ class LeRobotWriter:
         filter_keys: Mapping[str, Sequence[int]] | None = None,
         meta: Mapping[str, Any] | None = None,
     ) -> Path:
-        """Write the metadata and move the dataset to ``root``; returns ``root``.
+        """Write the metadata and move the dataset to `root`; returns `root`.
 
         Args:
-            splits: ``name -> episode positions``. By default a 90/10 train/valid split by
-                episode (:func:`~manipagents.data.splits.make_splits`, seed
-                ``meta["split_seed"]`` or 0), stratified within the filter keys named in
-                ``meta["split_groups"]`` (disjoint groups such as operators).
-            filter_keys: named subsets of episode positions (``"better"``, ``"20_percent"``).
-            meta: dataset-level extras kept in ``meta/manipagents.json`` (env metadata).
+            splits: `name -> episode positions`. By default a 90/10 train/valid split by
+                episode ([`make_splits`][manipagents.data.splits.make_splits], seed
+                `meta["split_seed"]` or 0), stratified within the filter keys named in
+                `meta["split_groups"]` (disjoint groups such as operators).
+            filter_keys: named subsets of episode positions (`"better"`, `"20_percent"`).
+            meta: dataset-level extras kept in `meta/manipagents.json` (env metadata).
         """
         if self._finalized:
             raise RuntimeError("finalize() was already called")
@@ -382,11 +382,11 @@ class LeRobotWriter:
 
 
 class _ParquetSink:
-    """Appends episode tables to ``data/chunk-XXX/file-XXX.parquet`` files.
+    """Appends episode tables to `data/chunk-XXX/file-XXX.parquet` files.
 
-    Episodes are buffered into row groups of about ``ROW_GROUP_BYTES`` (one parquet write
+    Episodes are buffered into row groups of about `ROW_GROUP_BYTES` (one parquet write
     per episode would dominate the cost of small episodes); a new file starts once the
-    current one holds more than ``limit`` bytes.
+    current one holds more than `limit` bytes.
     """
 
     ROW_GROUP_BYTES = 16 * 2**20
@@ -442,7 +442,7 @@ class _FileRoller:
         self.used = False
 
     def roll(self, nbytes: float, *, absolute: bool = False) -> bool:
-        """Account for ``nbytes`` more (or, with ``absolute``, a file now ``nbytes`` large);
+        """Account for `nbytes` more (or, with `absolute`, a file now `nbytes` large);
         return True when a new file was started."""
         size = nbytes if absolute else self.size + nbytes
         rolled = self.used and size > self.limit

@@ -1,18 +1,18 @@
 """Simulated manipulation tasks, scripted demonstrators and dataset collection.
 
-* MuJoCo tabletop tasks modelled on robomimic's suite (:class:`Lift`,
-  :class:`PickPlaceCan`, :class:`NutAssemblySquare`) and Zhu et al.'s block stacking
-  (:class:`Stack`), registered with gymnasium as ``manipagents/<Task>-v0``;
-* :func:`make_env`: the same tasks (and dm_control's Jaco tasks, ``"jaco/<task>"``) as
+* MuJoCo tabletop tasks modelled on robomimic's suite (`Lift`,
+  `PickPlaceCan`, `NutAssemblySquare`) and Zhu et al.'s block stacking
+  (`Stack`), registered with gymnasium as `manipagents/<Task>-v0`;
+* `make_env`: the same tasks (and dm_control's Jaco tasks, `"jaco/<task>"`) as
   TorchRL environments with our nested observation keys;
 * `DemoCurriculumReset`: demonstration states clustered by task stage, to start episodes
   from (Zhu et al.'s reset curriculum);
-* :func:`~manipagents.envs.demonstrators.make_demonstrator`: scripted operators of
-  controllable quality; :func:`~manipagents.envs.collect.collect_dataset` writes their
+* `make_demonstrator`: scripted operators of
+  controllable quality; `collect_dataset` writes their
   demonstrations as LeRobot datasets.
 
 Importing this package selects MuJoCo's EGL backend for offscreen rendering when
-``MUJOCO_GL`` is unset and there is no display (this must happen before ``mujoco`` is
+`MUJOCO_GL` is unset and there is no display (this must happen before `mujoco` is
 first imported; the tasks also switch to EGL by themselves when they first render
 headless).
 """

@@ -1,33 +1,33 @@
 """Shared MuJoCo machinery of the tabletop tasks: end-effector control, stepping, state, rendering.
 
 The robot is a parallel-jaw gripper driven in end-effector space (no arm): a free hand
-body welded to a MuJoCo mocap target (``assets/gripper.xml``). Actions follow robomimic
-App. E.1 (robosuite's OSC_POSE delta controller), 7-D in ``[-1, 1]`` at 20 Hz:
+body welded to a MuJoCo mocap target (`assets/gripper.xml`). Actions follow robomimic
+App. E.1 (robosuite's OSC_POSE delta controller), 7-D in `[-1, 1]` at 20 Hz:
 
-* ``a[0:3]``: end-effector translation, ``0.05 m`` per unit (robosuite's ``output_max``);
-* ``a[3:6]``: rotation in axis-angle form in the world frame, ``0.5 rad`` per unit, applied
-  about the end effector (``q <- exp(a[3:6] * 0.5) * q``);
-* ``a[6]``: gripper, ``-1`` fully open, ``+1`` fully closed (finger targets linear in
+* `a[0:3]`: end-effector translation, `0.05 m` per unit (robosuite's `output_max`);
+* `a[3:6]`: rotation in axis-angle form in the world frame, `0.5 rad` per unit, applied
+  about the end effector (`q <- exp(a[3:6] * 0.5) * q`);
+* `a[6]`: gripper, `-1` fully open, `+1` fully closed (finger targets linear in
   between).
 
 The deltas move the *commanded* end-effector pose (the mocap target), which is kept within
 5 cm and 0.5 rad of the measured pose and inside the task's workspace box, so a blocked
 gripper never winds up. The weld constraint pulls the hand towards the target during the
 25 physics substeps of 2 ms (500 Hz) that make up one control step; the controller needs
-no per-substep update, so a step is one ``mujoco.mj_step(model, data, nstep=25)`` call.
+no per-substep update, so a step is one `mujoco.mj_step(model, data, nstep=25)` call.
 
-Observations (robomimic names, float32; quaternions scalar-last ``(x, y, z, w)``, see
-:mod:`manipagents.envs.geometry`):
+Observations (robomimic names, float32; quaternions scalar-last `(x, y, z, w)`, see
+[`manipagents.envs.geometry`][manipagents.envs.geometry]):
 
-* ``robot0_eef_pos`` [3], ``robot0_eef_quat`` [4], ``robot0_gripper_qpos`` [2] (finger
-  slide joints, ``(+w, -w)`` for a half-opening ``w``, like the Panda gripper);
-* ``object`` [task specific] in the ``"low_dim"`` and ``"all"`` modes;
-* ``agentview_image`` and ``robot0_eye_in_hand_image`` (H x W x 3 uint8) in the
-  ``"image"`` and ``"all"`` modes;
-* on request (``extra_obs``), the observation-space study extras of robomimic App. E.3:
-  ``robot0_eef_vel_lin`` [3], ``robot0_eef_vel_ang`` [3], ``robot0_gripper_qvel`` [2]
-  (group ``"eef_vel"``) and ``robot0_joint_pos_cos`` / ``robot0_joint_pos_sin`` /
-  ``robot0_joint_vel`` [7] (group ``"joint"``). The gripper has no arm, so its seven
+* `robot0_eef_pos` [3], `robot0_eef_quat` [4], `robot0_gripper_qpos` [2] (finger
+  slide joints, `(+w, -w)` for a half-opening `w`, like the Panda gripper);
+* `object` [task specific] in the `"low_dim"` and `"all"` modes;
+* `agentview_image` and `robot0_eye_in_hand_image` (H x W x 3 uint8) in the
+  `"image"` and `"all"` modes;
+* on request (`extra_obs`), the observation-space study extras of robomimic App. E.3:
+  `robot0_eef_vel_lin` [3], `robot0_eef_vel_ang` [3], `robot0_gripper_qvel` [2]
+  (group `"eef_vel"`) and `robot0_joint_pos_cos` / `robot0_joint_pos_sin` /
+  `robot0_joint_vel` [7] (group `"joint"`). The gripper has no arm, so its seven
   "joints" are the generalized coordinates of a virtual Cartesian arm: end-effector
   position relative to the home position (3), orientation relative to the home orientation
   as a rotation vector (3) and finger opening (1);
@@ -37,8 +37,8 @@ Observations (robomimic names, float32; quaternions scalar-last ``(x, y, z, w)``
   (Sec. III-B2). It leaves out the mocap target, controls and solver warm start that
   `state` also holds.
 
-``state`` is the flat float64 MuJoCo state (time, qpos, qvel, actuator activations, solver
-warm start, ctrl, mocap pose): :meth:`ManipulationEnv.set_state` restores it exactly, so
+`state` is the flat float64 MuJoCo state (time, qpos, qvel, actuator activations, solver
+warm start, ctrl, mocap pose): `ManipulationEnv.set_state` restores it exactly, so
 stored actions replayed from a stored initial state reproduce the stored episode.
 """
 
@@ -136,11 +136,11 @@ def _expand_extra_obs(extra_obs: Sequence[str]) -> tuple[str, ...]:
 
 
 def _select_headless_gl() -> None:
-    """Use EGL when ``MUJOCO_GL`` is unset and there is no display.
+    """Use EGL when `MUJOCO_GL` is unset and there is no display.
 
-    ``mujoco`` picks its GL backend when first imported (GLFW by default, which needs a
-    display). If something imported ``mujoco`` before :mod:`manipagents.envs` could set
-    ``MUJOCO_GL=egl``, switch the backend here, before any context is created.
+    `mujoco` picks its GL backend when first imported (GLFW by default, which needs a
+    display). If something imported `mujoco` before [`manipagents.envs`][manipagents.envs] could set
+    `MUJOCO_GL=egl`, switch the backend here, before any context is created.
     """
     if os.environ.get("MUJOCO_GL") or os.environ.get("DISPLAY") or sys.platform != "linux":
         return
@@ -159,19 +159,19 @@ class ManipulationEnv(gymnasium.Env):
     """Base class of the MuJoCo tabletop tasks (gymnasium API, Dict observations).
 
     Args:
-        obs_mode: ``"low_dim"`` (proprioception + ``object``), ``"image"``
-            (proprioception + camera images, robomimic's image agents) or ``"all"``.
-        reward: ``"sparse"`` (1 on success, else 0) or ``"staged"`` (Zhu et al. App. C).
+        obs_mode: `"low_dim"` (proprioception + `object`), `"image"`
+            (proprioception + camera images, robomimic's image agents) or `"all"`.
+        reward: `"sparse"` (1 on success, else 0) or `"staged"` (Zhu et al. App. C).
         image_size: height and width of the camera images.
         cameras: camera names rendered in the image modes.
         extra_obs: extra observation names or groups (`"eef_vel"`, `"joint"`,
             `"privileged"`).
-        terminate_on_success: end the episode (``terminated=True``) at the first success,
+        terminate_on_success: end the episode (`terminated=True`) at the first success,
             as robomimic's evaluation does.
-        render_mode: ``None`` or ``"rgb_array"`` (front camera, ``render_size`` pixels).
+        render_mode: `None` or `"rgb_array"` (front camera, `render_size` pixels).
 
-    ``info`` holds ``"success"`` (bool) and ``"stage"`` (int). ``reset(options={"state":
-    s})`` starts the episode from the flat simulator state ``s`` instead of a random one.
+    `info` holds `"success"` (bool) and `"stage"` (int). `reset(options={"state":
+    s})` starts the episode from the flat simulator state `s` instead of a random one.
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": CONTROL_FREQ}
@@ -257,7 +257,7 @@ class ManipulationEnv(gymnasium.Env):
 
     # ------------------------------------------------------------------ task hooks
     def _setup(self) -> None:
-        """Look up the task's bodies, geoms and joints (called once from ``__init__``)."""
+        """Look up the task's bodies, geoms and joints (called once from `__init__`)."""
         raise NotImplementedError
 
     def _randomize(self, rng: np.random.Generator) -> None:
@@ -265,11 +265,11 @@ class ManipulationEnv(gymnasium.Env):
         raise NotImplementedError
 
     def _object_obs(self) -> np.ndarray:
-        """The task's ``object`` observation (``object_dim`` values)."""
+        """The task's `object` observation (`object_dim` values)."""
         raise NotImplementedError
 
     def _stage_conditions(self) -> list[bool]:
-        """Conditions of stages ``1..n-1`` for :func:`~manipagents.envs.rewards.highest_stage`."""
+        """Conditions of stages `1..n-1` for [`highest_stage`][manipagents.envs.rewards.highest_stage]."""
         raise NotImplementedError
 
     # ------------------------------------------------------------------ gymnasium API
@@ -329,7 +329,7 @@ class ManipulationEnv(gymnasium.Env):
         return state
 
     def set_state(self, state: np.ndarray) -> None:
-        """Restore a state from :meth:`get_state` (recomputes derived quantities)."""
+        """Restore a state from `get_state` (recomputes derived quantities)."""
         state = np.asarray(state, dtype=np.float64).reshape(-1)
         if state.shape != (self._state_size,):
             raise ValueError(
@@ -340,7 +340,7 @@ class ManipulationEnv(gymnasium.Env):
         mujoco.mj_forward(self.model, self.data)
 
     def stage(self) -> int:
-        """Current stage index (0 = initial, ``stages.success_stage`` = success)."""
+        """Current stage index (0 = initial, `stages.success_stage` = success)."""
         return highest_stage(self._stage_conditions())
 
     # ------------------------------------------------------------------ control
@@ -411,7 +411,7 @@ class ManipulationEnv(gymnasium.Env):
         return obs
 
     def eef_pose(self) -> tuple[np.ndarray, np.ndarray]:
-        """Measured end-effector position and ``(w, x, y, z)`` orientation (world frame)."""
+        """Measured end-effector position and `(w, x, y, z)` orientation (world frame)."""
         return self.data.site_xpos[self._eef_site].copy(), self.data.xquat[self._hand].copy()
 
     def _observation(self) -> dict[str, np.ndarray]:
@@ -497,7 +497,7 @@ class ManipulationEnv(gymnasium.Env):
         return mask
 
     def _touching(self, mask_a: np.ndarray, mask_b: np.ndarray) -> bool:
-        """Whether any active contact joins a geom of ``mask_a`` to one of ``mask_b``."""
+        """Whether any active contact joins a geom of `mask_a` to one of `mask_b`."""
         pairs = self.data.contact.geom
         if len(pairs) == 0:
             return False

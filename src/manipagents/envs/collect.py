@@ -1,34 +1,34 @@
-"""Collect scripted demonstrations as a LeRobot v3.0 dataset (``manipagents collect``).
+"""Collect scripted demonstrations as a LeRobot v3.0 dataset (`manipagents collect`).
 
 Dataset recipes (robomimic App. B.1):
 
-* ``ph`` / ``better`` / ``okay`` / ``worse``: every episode by one operator of that profile.
-* ``mh``: six operators, two of each quality (better, okay, worse), equal shares of the
-  episodes; filter keys ``better``, ``okay``, ``worse`` and their pairs ``okay_better``,
-  ``worse_better``, ``worse_okay``.
-* ``paired``: for each initial state one success (proficient operator) and one failure
+* `ph` / `better` / `okay` / `worse`: every episode by one operator of that profile.
+* `mh`: six operators, two of each quality (better, okay, worse), equal shares of the
+  episodes; filter keys `better`, `okay`, `worse` and their pairs `okay_better`,
+  `worse_better`, `worse_okay`.
+* `paired`: for each initial state one success (proficient operator) and one failure
   (the same operator throws the object out of the workspace), adjacent episodes
   (robomimic's Can-Paired, Sec. 4.2).
-* ``mg``: machine-generated-like rollouts of fixed length 150 from policies of graded
+* `mg`: machine-generated-like rollouts of fixed length 150 from policies of graded
   competence (robomimic trained 5 SAC checkpoints for Lift and 13 for Can), mostly
   failures, noisy in every action dimension like a stochastic RL policy; episodes do not
   stop at success.
 
 Human-like recipes keep successful demonstrations only, as robomimic's human datasets
-do: a failed rollout is redone from a new initial state (``info["attempt"]`` counts the
-redos). Each episode's ``info`` records ``profile``, ``operator`` (its group),
-``success`` (the task succeeded at some step), ``length``, ``seed`` (of the initial
-state) and ``attempt``, plus ``competence`` (mg) or ``pair`` (paired); the dataset's meta records
-the ``recipe_version`` (:data:`RECIPE_VERSIONS`). Every recipe gets ``20_percent`` / ``50_percent`` filter keys, sampled uniformly
+do: a failed rollout is redone from a new initial state (`info["attempt"]` counts the
+redos). Each episode's `info` records `profile`, `operator` (its group),
+`success` (the task succeeded at some step), `length`, `seed` (of the initial
+state) and `attempt`, plus `competence` (mg) or `pair` (paired); the dataset's meta records
+the `recipe_version` (`RECIPE_VERSIONS`). Every recipe gets `20_percent` / `50_percent` filter keys, sampled uniformly
 within each operator (pairs kept together), and a 90/10 train/valid split stratified the
 same way. Per-episode seeds derive from the master seed and the episode index, so the
 same seed gives the same dataset whatever the number of workers.
 
-Features: ``observation.<name>`` for every observation (images as
-``observation.images.<camera>``), ``action``, ``state`` (flat simulator state before the
-action), ``next.reward`` (sparse success reward), ``next.success``, ``next.stage``,
-``next.terminated`` (= success, robomimic's "done"), ``next.truncated`` (last frame of an
-episode that did not succeed) and ``next.done`` (either).
+Features: `observation.<name>` for every observation (images as
+`observation.images.<camera>`), `action`, `state` (flat simulator state before the
+action), `next.reward` (sparse success reward), `next.success`, `next.stage`,
+`next.terminated` (= success, robomimic's "done"), `next.truncated` (last frame of an
+episode that did not succeed) and `next.done` (either).
 """
 
 from __future__ import annotations
@@ -83,7 +83,7 @@ def _seed(*parts: int) -> int:
 
 
 def plan_episodes(task: str, recipe: str, episodes: int, seed: int = 0) -> list[EpisodeSpec]:
-    """The episode plan of a recipe (deterministic in ``seed``)."""
+    """The episode plan of a recipe (deterministic in `seed`)."""
     task = resolve_task(task)
     if recipe not in RECIPES:
         raise ValueError(f"unknown profile/recipe {recipe!r}; expected one of {RECIPES}")
@@ -301,23 +301,23 @@ def collect_dataset(
     overwrite: bool = False,
     action_dropping: float = 0.0,
 ) -> Path:
-    """Roll out a recipe's scripted operators and write a LeRobot v3.0 dataset at ``out``.
+    """Roll out a recipe's scripted operators and write a LeRobot v3.0 dataset at `out`.
 
     Args:
-        task: task name (``"Lift"``, ``"PickPlaceCan"``, ``"NutAssemblySquare"``, ``"Stack"``).
-        profile: recipe (see the module docstring): ``ph``, ``better``, ``okay``,
-            ``worse``, ``mh``, ``paired``, ``mg``.
+        task: task name (`"Lift"`, `"PickPlaceCan"`, `"NutAssemblySquare"`, `"Stack"`).
+        profile: recipe (see the module docstring): `ph`, `better`, `okay`,
+            `worse`, `mh`, `paired`, `mg`.
         episodes: number of episodes to write.
-        obs_mode: ``"low_dim"`` or ``"image"`` (cameras *and* the low-dim observations).
+        obs_mode: `"low_dim"` or `"image"` (cameras *and* the low-dim observations).
         out: dataset folder.
         workers: processes rolling out episodes (the main process writes).
         seed: master seed.
-        image_mode: ``"video"`` (mp4) or ``"image"`` (PNG) storage of camera frames.
+        image_mode: `"video"` (mp4) or `"image"` (PNG) storage of camera frames.
         show_progress: tqdm progress bar.
         image_size: camera image height and width.
-        overwrite: replace an existing dataset at ``out``.
+        overwrite: replace an existing dataset at `out`.
         action_dropping: the operators act through Zhu et al.'s action dropping (App. B.A):
-            each commanded action reaches the simulator with probability ``1 - p``,
+            each commanded action reaches the simulator with probability `1 - p`,
             otherwise the last executed one is executed again. The dataset records the
             commanded actions (what a policy acting under dropping has to output).
 
@@ -373,7 +373,7 @@ def collect_dataset(
 
 
 def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
-    """Add the ``manipagents collect`` options to ``parser``."""
+    """Add the `manipagents collect` options to `parser`."""
     parser.add_argument("--task", required=True, help="Lift, PickPlaceCan, NutAssemblySquare or Stack")
     parser.add_argument("--profile", required=True, choices=RECIPES, help="operator profile or dataset recipe")
     parser.add_argument("--episodes", type=int, required=True, help="number of episodes")
@@ -390,7 +390,7 @@ def add_collect_arguments(parser: argparse.ArgumentParser) -> argparse.ArgumentP
 
 
 def run_collect(args: argparse.Namespace) -> int:
-    """Run ``manipagents collect`` from parsed arguments; prints the dataset folder, returns 0."""
+    """Run `manipagents collect` from parsed arguments; prints the dataset folder, returns 0."""
     root = collect_dataset(
         args.task, args.profile, args.episodes, args.obs, args.out, workers=args.workers, seed=args.seed,
         image_mode=args.image_mode, show_progress=not args.no_progress, image_size=args.image_size,
@@ -401,12 +401,12 @@ def run_collect(args: argparse.Namespace) -> int:
 
 
 def recipe_version(recipe: str) -> int:
-    """The version of ``recipe``'s generator (recorded in the datasets it writes)."""
+    """The version of `recipe`'s generator (recorded in the datasets it writes)."""
     return RECIPE_VERSIONS.get(recipe, 1)
 
 
 def _collected_version(path: Path, episodes: int) -> int | None:
-    """The recipe version of the dataset at ``path`` (None when there is no complete dataset)."""
+    """The recipe version of the dataset at `path` (None when there is no complete dataset)."""
     from manipagents.data.sidecar import read_sidecar
 
     sidecar = read_sidecar(path, episodes) if (path / "meta" / "info.json").is_file() else None
@@ -423,12 +423,12 @@ def cached_demonstrations(
     workers: int = 2,
     action_dropping: float = 0.0,
 ) -> Path:
-    """The dataset ``collect_dataset(task, profile, episodes, obs_mode, seed=seed, ...)``, collected once.
+    """The dataset `collect_dataset(task, profile, episodes, obs_mode, seed=seed, ...)`, collected once.
 
-    It lives under ``<cache dir>/demonstrations/<task>-<profile>-<obs_mode>-<episodes>ep-seed<seed>``
-    (plus ``-drop<p>`` with action dropping; the cache dir of
-    :func:`manipagents.data.cache.resolve_cache_dir`) and later calls reuse it, unless it
-    was written by an older version of the recipe (:data:`RECIPE_VERSIONS`).
+    It lives under `<cache dir>/demonstrations/<task>-<profile>-<obs_mode>-<episodes>ep-seed<seed>`
+    (plus `-drop<p>` with action dropping; the cache dir of
+    [`manipagents.data.cache.resolve_cache_dir`][manipagents.data.cache.resolve_cache_dir]) and later calls reuse it, unless it
+    was written by an older version of the recipe (`RECIPE_VERSIONS`).
     """
     from manipagents.data.cache import resolve_cache_dir
 

@@ -1,7 +1,7 @@
 """Small quaternion and rotation helpers shared by the tasks and the demonstrators.
 
-MuJoCo stores quaternions scalar-first ``(w, x, y, z)``; every quaternion this package
-puts in an *observation* is scalar-last ``(x, y, z, w)``, the robosuite / robomimic
+MuJoCo stores quaternions scalar-first `(w, x, y, z)`; every quaternion this package
+puts in an *observation* is scalar-last `(x, y, z, w)`, the robosuite / robomimic
 convention, so datasets converted from robomimic and datasets collected here agree.
 """
 
@@ -24,17 +24,17 @@ __all__ = [
 
 
 def wxyz_to_xyzw(q: np.ndarray) -> np.ndarray:
-    """Reorder a MuJoCo quaternion ``(w, x, y, z)`` into ``(x, y, z, w)``."""
+    """Reorder a MuJoCo quaternion `(w, x, y, z)` into `(x, y, z, w)`."""
     return np.asarray(q)[..., [1, 2, 3, 0]]
 
 
 def xyzw_to_wxyz(q: np.ndarray) -> np.ndarray:
-    """Reorder an observation quaternion ``(x, y, z, w)`` into MuJoCo's ``(w, x, y, z)``."""
+    """Reorder an observation quaternion `(x, y, z, w)` into MuJoCo's `(w, x, y, z)`."""
     return np.asarray(q, dtype=np.float64)[..., [3, 0, 1, 2]]
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a * b`` of two ``(w, x, y, z)`` quaternions."""
+    """Hamilton product `a * b` of two `(w, x, y, z)` quaternions."""
     aw, ax, ay, az = a
     bw, bx, by, bz = b
     return np.array(
@@ -48,12 +48,12 @@ def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def quat_conj(q: np.ndarray) -> np.ndarray:
-    """Conjugate (inverse for unit quaternions) of a ``(w, x, y, z)`` quaternion."""
+    """Conjugate (inverse for unit quaternions) of a `(w, x, y, z)` quaternion."""
     return np.array([q[0], -q[1], -q[2], -q[3]])
 
 
 def quat_to_mat(q: np.ndarray) -> np.ndarray:
-    """Rotation matrix of a unit ``(w, x, y, z)`` quaternion."""
+    """Rotation matrix of a unit `(w, x, y, z)` quaternion."""
     w, x, y, z = q
     return np.array(
         [
@@ -65,7 +65,7 @@ def quat_to_mat(q: np.ndarray) -> np.ndarray:
 
 
 def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
-    """Axis-angle vector ``angle * axis`` (angle in ``[0, pi]``) of a ``(w, x, y, z)`` quaternion."""
+    """Axis-angle vector `angle * axis` (angle in `[0, pi]`) of a `(w, x, y, z)` quaternion."""
     q = q if q[0] >= 0 else -q
     sin_half = float(np.linalg.norm(q[1:]))
     if sin_half < 1e-12:
@@ -74,7 +74,7 @@ def quat_to_rotvec(q: np.ndarray) -> np.ndarray:
 
 
 def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
-    """``(w, x, y, z)`` quaternion of the rotation ``exp([v]x)``: angle ``|v|`` about ``v/|v|``."""
+    """`(w, x, y, z)` quaternion of the rotation `exp([v]x)`: angle `|v|` about `v/|v|`."""
     angle = float(np.linalg.norm(v))
     if angle < 1e-12:
         return np.array([1.0, 0.5 * v[0], 0.5 * v[1], 0.5 * v[2]])
@@ -82,12 +82,12 @@ def rotvec_to_quat(v: np.ndarray) -> np.ndarray:
 
 
 def yaw_quat(yaw: float) -> np.ndarray:
-    """``(w, x, y, z)`` quaternion of a rotation by ``yaw`` about the world z axis."""
+    """`(w, x, y, z)` quaternion of a rotation by `yaw` about the world z axis."""
     return np.array([np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2)])
 
 
 def yaw_of(q: np.ndarray) -> float:
-    """Heading of the body x axis in the world xy plane for a ``(w, x, y, z)`` quaternion."""
+    """Heading of the body x axis in the world xy plane for a `(w, x, y, z)` quaternion."""
     w, x, y, z = q
     return float(np.arctan2(2 * (x * y + z * w), 1 - 2 * (y * y + z * z)))
 
@@ -95,9 +95,9 @@ def yaw_of(q: np.ndarray) -> float:
 def relative_pose(
     pos: np.ndarray, quat: np.ndarray, frame_pos: np.ndarray, frame_quat: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Pose ``(pos, quat)`` (world, ``wxyz``) expressed in the frame ``(frame_pos, frame_quat)``.
+    """Pose `(pos, quat)` (world, `wxyz`) expressed in the frame `(frame_pos, frame_quat)`.
 
-    Returns ``R_f^T (p - p_f)`` and ``q_f^-1 * q``, robosuite's ``pose_in_A_to_pose_in_B``.
+    Returns `R_f^T (p - p_f)` and `q_f^-1 * q`, robosuite's `pose_in_A_to_pose_in_B`.
     """
     rel_pos = quat_to_mat(frame_quat).T @ (pos - frame_pos)
     return rel_pos, quat_mul(quat_conj(frame_quat), quat)

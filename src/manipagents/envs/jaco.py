@@ -1,33 +1,33 @@
 """dm_control's Jaco manipulation tasks (the arm of Zhu et al. 2018) as TorchRL environments.
 
-``make_env("jaco/lift_brick_features")`` (or ``stack_2_bricks``, ``*_vision``) loads
-``dm_control.manipulation`` and wraps it with TorchRL's ``DMControlWrapper``; the
+`make_env("jaco/lift_brick_features")` (or `stack_2_bricks`, `*_vision`) loads
+`dm_control.manipulation` and wraps it with TorchRL's `DMControlWrapper`; the
 observations are renamed onto our keys:
 
 =========================================== ===========================================
 dm_control observation                      key
 =========================================== ===========================================
-``jaco_arm/joints_pos`` [6, 2] (sin, cos)   ``("observation", "robot0_joint_pos_sin")`` [6],
-                                            ``("observation", "robot0_joint_pos_cos")`` [6]
-``jaco_arm/joints_vel`` [6]                 ``("observation", "robot0_joint_vel")``
-``jaco_arm/joints_torque`` [6]              ``("observation", "robot0_joint_torque")``
-``jaco_arm/jaco_hand/joints_pos`` [3]       ``("observation", "robot0_gripper_qpos")``
-``jaco_arm/jaco_hand/joints_vel`` [3]       ``("observation", "robot0_gripper_qvel")``
-``jaco_arm/jaco_hand/pinch_site_pos`` [3]   ``("observation", "robot0_eef_pos")``
-``jaco_arm/jaco_hand/pinch_site_rmat`` [9]  ``("observation", "robot0_eef_quat")`` (x, y, z, w)
-brick poses (``*_features`` only)           ``("observation", "object")``: lift 10-D
+`jaco_arm/joints_pos` [6, 2] (sin, cos)   `("observation", "robot0_joint_pos_sin")` [6],
+                                            `("observation", "robot0_joint_pos_cos")` [6]
+`jaco_arm/joints_vel` [6]                 `("observation", "robot0_joint_vel")`
+`jaco_arm/joints_torque` [6]              `("observation", "robot0_joint_torque")`
+`jaco_arm/jaco_hand/joints_pos` [3]       `("observation", "robot0_gripper_qpos")`
+`jaco_arm/jaco_hand/joints_vel` [3]       `("observation", "robot0_gripper_qvel")`
+`jaco_arm/jaco_hand/pinch_site_pos` [3]   `("observation", "robot0_eef_pos")`
+`jaco_arm/jaco_hand/pinch_site_rmat` [9]  `("observation", "robot0_eef_quat")` (x, y, z, w)
+brick poses (`*_features` only)           `("observation", "object")`: lift 10-D
                                             (brick pos, quat, eef - brick), stack 23-D
                                             (our Stack layout, moving brick first)
-``front_close`` image (``*_vision`` only)   ``("observation", "images", "agentview")``
+`front_close` image (`*_vision` only)   `("observation", "images", "agentview")`
 =========================================== ===========================================
 
-plus ``"state"`` (dm_control's physics state: qpos, qvel, act), ``"success"`` (the task's
+plus `"state"` (dm_control's physics state: qpos, qvel, act), `"success"` (the task's
 own reward reaches 1: brick lifted above the target height / bricks stacked) and
-``"stage"`` (Zhu et al. App. C: lift = reach 0.125, lift 1.0; stack = reach 0.125, lift
+`"stage"` (Zhu et al. App. C: lift = reach 0.125, lift 1.0; stack = reach 0.125, lift
 0.25, stack 1.0). Actions are dm_control's 9-D joint velocities (six arm joints in rad/s,
 three finger velocities), bounded by the actuator ranges; control runs at 25 Hz
-(dm_control's control step of 40 ms). ``reward`` is ``"sparse"``, ``"staged"`` or
-``"native"`` (dm_control's shaped reward).
+(dm_control's control step of 40 ms). `reward` is `"sparse"`, `"staged"` or
+`"native"` (dm_control's shaped reward).
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ _JACO_LIFT_TO = 0.42  # dm_control's lift target: the brick's lowest vertex 0.3 
 
 
 def _split_name(name: str, obs_mode: str) -> tuple[str, str]:
-    """``"jaco/lift_brick[_features|_vision]"`` -> (dm_control env name, base task)."""
+    """`"jaco/lift_brick[_features|_vision]"` -> (dm_control env name, base task)."""
     body = name.removeprefix("jaco/")
     for suffix in ("_features", "_vision"):
         if body.endswith(suffix):
@@ -82,13 +82,13 @@ class JacoEnv(DMControlWrapper):
     """A dm_control Jaco task with our observation keys, success, stage and state.
 
     Args:
-        task: ``"jaco/<task>_features"`` or ``"jaco/<task>_vision"``.
-        reward: ``"sparse"``, ``"staged"`` or ``"native"``.
+        task: `"jaco/<task>_features"` or `"jaco/<task>_vision"`.
+        reward: `"sparse"`, `"staged"` or `"native"`.
         terminate_on_success: end the episode at the first success.
         seed: seed of dm_control's task randomness.
         device: output device.
 
-    ``reset(state=s)`` starts from a stored physics state.
+    `reset(state=s)` starts from a stored physics state.
     """
 
     def __init__(
@@ -170,7 +170,7 @@ class JacoEnv(DMControlWrapper):
     def _bricks(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """(centre position, wxyz quaternion) of the bricks, the one to move first.
 
-        The same values as dm_control's ``<brick>/position`` and ``/orientation``
+        The same values as dm_control's `<brick>/position` and `/orientation`
         observables, read from the physics so that the vision variants have them too.
         """
         data = self.physics.named.data
@@ -264,11 +264,11 @@ def make_jaco_env(
     terminate_on_success: bool = True,
     **unused: Any,
 ) -> TransformedEnv:
-    """:func:`~manipagents.envs.torchrl_env.make_env` for ``"jaco/<task>"`` names.
+    """[`make_env`][manipagents.envs.torchrl_env.make_env] for `"jaco/<task>"` names.
 
-    ``obs_mode="low_dim"`` picks the ``_features`` variant and ``"image"`` the
-    ``_vision`` one when the name has no suffix. dm_control fixes the camera at 84x84.
-    Episodes last dm_control's 250 steps unless ``horizon`` is shorter (the horizon table,
+    `obs_mode="low_dim"` picks the `_features` variant and `"image"` the
+    `_vision` one when the name has no suffix. dm_control fixes the camera at 84x84.
+    Episodes last dm_control's 250 steps unless `horizon` is shorter (the horizon table,
     [`default_horizon`][manipagents.envs.default_horizon]).
     """
     if unused:
@@ -286,18 +286,18 @@ def make_jaco_env(
 class JacoDemonstrator:
     """Scripted Jaco operator: Jacobian-based velocity control of the pinch site.
 
-    The joint velocities solve ``J(q) qdot = [v; w]`` by damped least squares, where
-    ``J`` is the pinch site's 6x6 Jacobian over the arm joints (computed on a private
-    copy of the arm model at the observed joint angles), ``v`` a capped proportional
-    step towards the phase target and ``w`` turns the hand to point down with its fingers
+    The joint velocities solve `J(q) qdot = [v; w]` by damped least squares, where
+    `J` is the pinch site's 6x6 Jacobian over the arm joints (computed on a private
+    copy of the arm model at the observed joint angles), `v` a capped proportional
+    step towards the phase target and `w` turns the hand to point down with its fingers
     closing across the brick's short side. Phases: above the brick, down to it, close the
     fingers (holding still until they stop), lift; a brick left behind starts a new
-    attempt. The profile sets the hand speed (``speed`` 0.01 m/step is 0.25 m/s) and the
-    aiming error. Only ``lift_brick`` is scripted.
+    attempt. The profile sets the hand speed (`speed` 0.01 m/step is 0.25 m/s) and the
+    aiming error. Only `lift_brick` is scripted.
 
-    Observation-only: it reads ``robot0_joint_pos_sin/cos``, ``robot0_eef_pos``,
-    ``robot0_eef_quat``, ``robot0_gripper_qvel`` and ``object`` (so the ``_features``
-    variants). ``act`` returns a 9-D float32 action.
+    Observation-only: it reads `robot0_joint_pos_sin/cos`, `robot0_eef_pos`,
+    `robot0_eef_quat`, `robot0_gripper_qvel` and `object` (so the `_features`
+    variants). `act` returns a 9-D float32 action.
     """
 
     def __init__(self, task: str, profile: OperatorProfile, seed: int | None = None) -> None:
@@ -394,7 +394,7 @@ class JacoDemonstrator:
 
 
 def _closest(q: np.ndarray, period: float) -> np.ndarray:
-    """Among rotations by multiples of ``period`` about z, the error quaternion of least angle."""
+    """Among rotations by multiples of `period` about z, the error quaternion of least angle."""
     best, best_angle = q, np.inf
     for k in range(int(round(2 * np.pi / period))):
         candidate = quat_mul(yaw_quat(k * period), q) if k else q

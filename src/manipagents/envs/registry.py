@@ -44,7 +44,7 @@ _MH_TYPES = ("mh", "better", "okay", "worse", "okay_better", "worse_better", "wo
 
 
 def resolve_task(name: str) -> str:
-    """Canonical task name for ``name`` (``"Lift"``, ``"can"``, ``"manipagents/Stack-v0"``...)."""
+    """Canonical task name for `name` (`"Lift"`, `"can"`, `"manipagents/Stack-v0"`...)."""
     if name in TASKS:
         return name
     key = name.removeprefix("manipagents/").removesuffix("-v0")

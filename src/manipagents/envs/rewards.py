@@ -2,9 +2,9 @@
 
 A task is split into ordered stages (e.g. *initial*, *reaching*, *lifting*, *stacking*);
 the stage is a function of the current physical state only and the reward is the constant
-assigned to that stage, ``r(s) = values[stage(s)]``. It changes only when the task moves
+assigned to that stage, `r(s) = values[stage(s)]`. It changes only when the task moves
 from one stage to another. The last stage is task success; the sparse reward is
-``1[stage(s) = last]``.
+`1[stage(s) = last]`.
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ __all__ = ["StagedReward", "highest_stage", "LIFT_STAGES", "PLACE_STAGES", "STAC
 
 @dataclass(frozen=True)
 class StagedReward:
-    """Stage names and their constant rewards; ``values[0]`` is the initial stage (0)."""
+    """Stage names and their constant rewards; `values[0]` is the initial stage (0)."""
 
     names: tuple[str, ...]
     values: tuple[float, ...]
@@ -41,9 +41,9 @@ class StagedReward:
 
 
 def highest_stage(reached: Sequence[bool]) -> int:
-    """Index (1-based) of the last true condition in ``reached``, 0 when none holds.
+    """Index (1-based) of the last true condition in `reached`, 0 when none holds.
 
-    ``reached[k]`` is the condition of stage ``k + 1``; a state belongs to the highest
+    `reached[k]` is the condition of stage `k + 1`; a state belongs to the highest
     stage whose condition it satisfies (a stacked block counts as stacked even once the
     gripper has left it).
     """

@@ -1,9 +1,9 @@
 """TorchRL environments for the tabletop tasks: nested keys, batching, horizon, state resets.
 
-The gymnasium tasks emit flat names (``robot0_eef_pos``, ``agentview_image``); the TorchRL
-env puts them under the keys our datasets use: ``("observation", "robot0_eef_pos")``,
-``("observation", "images", "agentview")``, plus ``"state"`` (flat simulator state),
-``"success"`` ([1] bool) and ``"stage"`` ([1] int64), which appear under ``"next"`` after
+The gymnasium tasks emit flat names (`robot0_eef_pos`, `agentview_image`); the TorchRL
+env puts them under the keys our datasets use: `("observation", "robot0_eef_pos")`,
+`("observation", "images", "agentview")`, plus `"state"` (flat simulator state),
+`"success"` ([1] bool) and `"stage"` ([1] int64), which appear under `"next"` after
 a step.
 """
 
@@ -362,14 +362,14 @@ def make_env(
     dataset_type: str | None = None,
     **task_kwargs: Any,
 ) -> TransformedEnv:
-    """A TorchRL env for a tabletop task (or ``"jaco/<task>"``), batched when ``num_envs > 1``.
+    """A TorchRL env for a tabletop task (or `"jaco/<task>"`), batched when `num_envs > 1`.
 
     Wraps `ManipulationTorchEnv` through `wrap_env`: with `num_envs > 1` one batched
     `ManipulationTorchEnv(num_envs=...)` steps the tasks in this process (equal, step for
     step, to a `SerialEnv` of single tasks), or a `ParallelEnv` of single tasks when
-    `parallel=True`. ``horizon`` defaults to the horizon table
+    `parallel=True`. `horizon` defaults to the horizon table
     ([`default_horizon`][manipagents.envs.default_horizon]: robomimic Table 5, 400; 500 when
-    ``dataset_type`` is an MH type; Stack 500; Jaco 250). Reset to stored states with
+    `dataset_type` is an MH type; Stack 500; Jaco 250). Reset to stored states with
     `reset_to_state`.
 
     Examples:
@@ -429,10 +429,10 @@ def wrap_env(
 
 
 def reset_to_state(env: EnvBase, state: Any) -> TensorDictBase:
-    """Reset ``env`` (single or batched) to flat simulator states.
+    """Reset `env` (single or batched) to flat simulator states.
 
-    ``state`` is ``[state_size]`` for a single env or ``[num_envs, state_size]`` for a
-    batched one (e.g. the ``"state"`` entries of a dataset's frames).
+    `state` is `[state_size]` for a single env or `[num_envs, state_size]` for a
+    batched one (e.g. the `"state"` entries of a dataset's frames).
     """
     state = torch.as_tensor(_as_numpy(state), dtype=torch.float64)
     if env.batch_size == torch.Size([]):

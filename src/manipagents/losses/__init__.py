@@ -1,4 +1,4 @@
-"""One ``torchrl.objectives.LossModule`` per algorithm."""
+"""One `torchrl.objectives.LossModule` per algorithm."""
 
 from manipagents.losses._utils import bellman_target
 from manipagents.losses.auxiliary import AuxiliaryStateLoss

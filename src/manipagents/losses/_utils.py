@@ -15,10 +15,10 @@ __all__ = ["TransitionKeys", "bellman_target", "cosine_distance", "is_distributi
 
 
 def masked_mean(value: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
-    """Mean of ``value`` over the entries where ``mask`` is True (all entries when ``mask`` is None).
+    """Mean of `value` over the entries where `mask` is True (all entries when `mask` is None).
 
-    ``mask`` broadcasts against ``value`` after dropping trailing singleton dimensions
-    (a ``[B, T, 1]`` mask applies to a ``[B, T]`` loss). Masked-out entries are
+    `mask` broadcasts against `value` after dropping trailing singleton dimensions
+    (a `[B, T, 1]` mask applies to a `[B, T]` loss). Masked-out entries are
     selected away, not multiplied by zero, so non-finite values there do not leak into
     the result or its gradient. An all-False mask gives 0.
     """
@@ -32,25 +32,25 @@ def masked_mean(value: torch.Tensor, mask: torch.Tensor | None = None) -> torch.
 
 
 def cosine_distance(prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """``1 - cos(prediction, target)`` along the last dimension (robomimic's ``cosine_loss``, per sample)."""
+    """`1 - cos(prediction, target)` along the last dimension (robomimic's `cosine_loss`, per sample)."""
     return 1.0 - F.cosine_similarity(prediction, target, dim=-1)
 
 
 def is_distributional(actor: nn.Module) -> bool:
-    """Whether ``actor`` outputs an action distribution (a ``ProbabilisticActor`` or similar)."""
+    """Whether `actor` outputs an action distribution (a `ProbabilisticActor` or similar)."""
     return isinstance(actor, ProbabilisticTensorDictSequential)
 
 
 @dataclass
 class TransitionKeys:
-    """Batch entries read by the transition losses (BCQ, CQL); ``reward``, ``terminated``
-    and ``discount`` live under ``"next"``.
+    """Batch entries read by the transition losses (BCQ, CQL); `reward`, `terminated`
+    and `discount` live under `"next"`.
 
     Attributes:
-        action: the dataset action. Defaults to ``"action"``.
-        reward: reward (n-step sum). Defaults to ``"reward"``.
-        terminated: cuts the bootstrap. Defaults to ``"terminated"``.
-        discount: per-sample discount (``gamma ** n``), optional. Defaults to ``"discount"``.
+        action: the dataset action. Defaults to `"action"`.
+        reward: reward (n-step sum). Defaults to `"reward"`.
+        terminated: cuts the bootstrap. Defaults to `"terminated"`.
+        discount: per-sample discount (`gamma ** n`), optional. Defaults to `"discount"`.
     """
 
     action: NestedKey = "action"

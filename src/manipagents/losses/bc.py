@@ -1,7 +1,7 @@
 """Behavioural cloning: regression for deterministic actors, NLL for distributional ones.
 
-robomimic App. C.1: ``min_theta E_{(s, a) ~ D} ||pi_theta(s) - a||^2`` for BC, and
-``min_theta E_{(s, a) ~ D} [-log pi_theta(a | s)]`` for BC with a Gaussian or GMM
+robomimic App. C.1: `min_theta E_{(s, a) ~ D} ||pi_theta(s) - a||^2` for BC, and
+`min_theta E_{(s, a) ~ D} [-log pi_theta(a | s)]` for BC with a Gaussian or GMM
 policy (App. D.1, J).
 """
 
@@ -35,26 +35,26 @@ _REGRESSION = {
 class BCLoss(LossModule):
     """Behavioural cloning loss for a feed-forward actor (robomimic App. C.1).
 
-    * distributional actors (``loss_function="nll"``, the default for them):
-      ``loss_actor = -mean_i log pi(a_i | s_i)``, with the *trained* distribution even
-      in ``eval()`` mode — low-noise evaluation (App. J) is switched off while the loss
+    * distributional actors (`loss_function="nll"`, the default for them):
+      `loss_actor = -mean_i log pi(a_i | s_i)`, with the *trained* distribution even
+      in `eval()` mode — low-noise evaluation (App. J) is switched off while the loss
       runs, so a validation NLL scores the learned standard deviations, not 1e-4;
-    * deterministic actors (``"l2"`` by default, or ``"l1"`` / ``"smooth_l1"``):
-      ``loss_actor = mean_i main(pi(s_i), a_i) + l1_weight * mean_i smoothL1(pi(s_i), a_i)
-      + cos_weight * mean_i (1 - cos(pi(s_i)[:3], a_i[:3]))``, robomimic's
-      ``loss.l2_weight`` / ``loss.l1_weight`` (a smooth-L1 term, as in robomimic) /
-      ``loss.cos_weight`` (on the end-effector translation, the first 3 action
-      dimensions). ``main`` and the smooth-L1 term average over action dimensions.
+    * deterministic actors (`"l2"` by default, or `"l1"` / `"smooth_l1"`):
+      `loss_actor = mean_i main(pi(s_i), a_i) + l1_weight * mean_i smoothL1(pi(s_i), a_i)
+      + cos_weight * mean_i (1 - cos(pi(s_i)[:3], a_i[:3]))`, robomimic's
+      `loss.l2_weight` / `loss.l1_weight` (a smooth-L1 term, as in robomimic) /
+      `loss.cos_weight` (on the end-effector translation, the first 3 action
+      dimensions). `main` and the smooth-L1 term average over action dimensions.
 
-    TorchRL's ``BCLoss`` is not reused: it runs a distributional actor twice per
-    call (a forward pass and then ``get_dist``), has no weighted L1 / cosine terms and
+    TorchRL's `BCLoss` is not reused: it runs a distributional actor twice per
+    call (a forward pass and then `get_dist`), has no weighted L1 / cosine terms and
     no way to bypass low-noise evaluation. The actor is a regular submodule: the loss's
     parameters are the actor's. Recurrent actors go through
-    :class:`~manipagents.losses.BCRNNLoss`.
+    [`BCRNNLoss`][manipagents.losses.BCRNNLoss].
 
-    Returns a TensorDict with ``loss_actor`` and detached diagnostics:
-    ``log_likelihood`` (NLL) or the unweighted regression terms (``l2``, ``l1``,
-    ``smooth_l1``, ``cosine``).
+    Returns a TensorDict with `loss_actor` and detached diagnostics:
+    `log_likelihood` (NLL) or the unweighted regression terms (`l2`, `l1`,
+    `smooth_l1`, `cosine`).
 
     Examples:
         >>> import torch
@@ -76,7 +76,7 @@ class BCLoss(LossModule):
 
         Attributes:
             action: the demonstrated action (and where a deterministic actor writes
-                its prediction). Defaults to ``"action"``.
+                its prediction). Defaults to `"action"`.
         """
 
         action: NestedKey = "action"

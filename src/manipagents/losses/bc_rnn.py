@@ -1,14 +1,14 @@
-"""Behavioural cloning of a recurrent policy on ``[B, T]`` windows (BC-RNN, robomimic App. C.1).
+"""Behavioural cloning of a recurrent policy on `[B, T]` windows (BC-RNN, robomimic App. C.1).
 
-The recurrent actor is unrolled over each window of ``T`` consecutive steps from a
-zero state, ``(pi_t, h_{t+1}) = pi_theta(s_t, h_t)``, and the per-step BC loss is
+The recurrent actor is unrolled over each window of `T` consecutive steps from a
+zero state, `(pi_t, h_{t+1}) = pi_theta(s_t, h_t)`, and the per-step BC loss is
 averaged over the valid steps:
 
-``L = sum_{b,t} m_bt l(pi_theta(. | s_{b,<=t}), a_bt) / sum_{b,t} m_bt``,
+`L = sum_{b,t} m_bt l(pi_theta(. | s_{b,<=t}), a_bt) / sum_{b,t} m_bt`,
 
-with ``m`` the window's validity mask (False on the padded steps that repeat an
-episode's edge frame). robomimic averages over all ``B * T`` steps, padding included
-(``count_padding=True``).
+with `m` the window's validity mask (False on the padded steps that repeat an
+episode's edge frame). robomimic averages over all `B * T` steps, padding included
+(`count_padding=True`).
 """
 
 from __future__ import annotations
@@ -28,20 +28,20 @@ __all__ = ["BCRNNLoss"]
 
 
 class BCRNNLoss(BCLoss):
-    """:class:`~manipagents.losses.BCLoss` on ``[B, T]`` windows through a recurrent actor.
+    """[`BCLoss`][manipagents.losses.BCLoss] on `[B, T]` windows through a recurrent actor.
 
-    The actor runs in TorchRL's recurrent mode (which ``LossModule.forward`` enters):
-    each window starts from zero state and restarts wherever ``"is_init"`` is set;
-    windows without an ``"is_init"`` entry are treated as one sequence each. Steps
-    whose ``mask`` entry is False are left out of every average unless
-    ``count_padding=True`` (robomimic's behaviour: every step counts). Low-noise
-    evaluation is off while the loss runs, as for ``BCLoss``.
+    The actor runs in TorchRL's recurrent mode (which `LossModule.forward` enters):
+    each window starts from zero state and restarts wherever `"is_init"` is set;
+    windows without an `"is_init"` entry are treated as one sequence each. Steps
+    whose `mask` entry is False are left out of every average unless
+    `count_padding=True` (robomimic's behaviour: every step counts). Low-noise
+    evaluation is off while the loss runs, as for `BCLoss`.
 
     Args:
         actor_network: a recurrent (or feed-forward) actor, e.g.
-            ``make_actor(..., rnn={"hidden_size": 400})``.
-        loss_function, l1_weight, cos_weight: as in ``BCLoss``.
-        count_padding: average over all ``B * T`` steps, padded ones included.
+            `make_actor(..., rnn={"hidden_size": 400})`.
+        loss_function, l1_weight, cos_weight: as in `BCLoss`.
+        count_padding: average over all `B * T` steps, padded ones included.
 
     Examples:
         >>> import torch
@@ -63,9 +63,9 @@ class BCRNNLoss(BCLoss):
 
         Attributes:
             action: the demonstrated action (and where a deterministic actor writes
-                its prediction). Defaults to ``"action"``.
-            mask: boolean ``[B, T]`` (or ``[B, T, 1]``) entry, True on valid steps.
-                Defaults to ``"mask"``.
+                its prediction). Defaults to `"action"`.
+            mask: boolean `[B, T]` (or `[B, T, 1]`) entry, True on valid steps.
+                Defaults to `"mask"`.
         """
 
         action: NestedKey = "action"

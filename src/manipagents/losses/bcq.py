@@ -18,54 +18,54 @@ __all__ = ["BCQLoss"]
 class BCQLoss(LossModule):
     """BCQ with a generative action sampler, a critic ensemble and an optional perturbation actor.
 
-    With ``a_1..a_K`` drawn from the sampler at ``s'`` (``K = num_action_samples = 10``)
-    and, when a perturbation actor is given, replaced by ``xi'(s', a_i)`` (target actor):
+    With `a_1..a_K` drawn from the sampler at `s'` (`K = num_action_samples = 10`)
+    and, when a perturbation actor is given, replaced by `xi'(s', a_i)` (target actor):
 
-    .. math::
+    $$
+    y = r + (1 - d)\\,\\gamma\\,\\max_i \\big[\\lambda \\min_j Q'_j(s', a_i)
+        + (1 - \\lambda) \\max_j Q'_j(s', a_i)\\big]
+    $$
 
-        y = r + (1 - d)\\,\\gamma\\,\\max_i \\big[\\lambda \\min_j Q'_j(s', a_i)
-            + (1 - \\lambda) \\max_j Q'_j(s', a_i)\\big]
-
-    with ``lambda = ensemble_weight = 0.75`` and ``Q'_j`` the target critics. The terms,
+    with `lambda = ensemble_weight = 0.75` and `Q'_j` the target critics. The terms,
     each owned by its own optimiser:
 
-    * ``loss_action_sampler`` — VAE sampler: ``mean(||x_hat - a||^2) + kl_weight * KL``
+    * `loss_action_sampler` — VAE sampler: `mean(||x_hat - a||^2) + kl_weight * KL`
       (reconstruction averaged over action dims, KL summed over latent dims); GMM
-      sampler (:class:`~manipagents.modules.critics.PolicySampler`, Table 19):
-      ``-mean(log pi(a | s))``. Optimiser over ``loss.action_sampler_params``, lr ASLR
+      sampler ([`PolicySampler`][manipagents.modules.critics.PolicySampler], Table 19):
+      `-mean(log pi(a | s))`. Optimiser over `loss.action_sampler_params`, lr ASLR
       (1e-4; 1e-3 for MG).
-    * ``loss_qvalue`` — ``sum_j mean((Q_j(s, a) - y)^2)``. Optimiser over
-      ``loss.qvalue_network_params``, lr CLR (1e-4; 1e-3 for MG and image PH).
-    * ``loss_actor`` (only with a perturbation actor, on for MG low-dim data) —
-      ``-mean(Q_1(s, xi(s, a)))`` for ``a`` drawn from the sampler at ``s``. Optimiser
-      over ``loss.actor_network_params`` (1e-3, robomimic).
+    * `loss_qvalue` — `sum_j mean((Q_j(s, a) - y)^2)`. Optimiser over
+      `loss.qvalue_network_params`, lr CLR (1e-4; 1e-3 for MG and image PH).
+    * `loss_actor` (only with a perturbation actor, on for MG low-dim data) —
+      `-mean(Q_1(s, xi(s, a)))` for `a` drawn from the sampler at `s`. Optimiser
+      over `loss.actor_network_params` (1e-3, robomimic).
 
     Each term reaches only its own network: the target is computed without gradients,
     sampled actions are detached and the actor's critic is evaluated with detached
     parameters. As in robomimic, action proposals are drawn with the sampler in
-    ``eval()`` mode (a GMM sampler with low-noise evaluation then returns mode means)
-    and the target networks are evaluated in ``eval()`` mode. Target critics (and the target actor) follow
-    ``SoftUpdate(loss, tau=5e-4)`` (5e-3 for MG). The rollout policy is
-    :class:`~manipagents.modules.critics.ArgmaxQPolicy` (100 candidates).
+    `eval()` mode (a GMM sampler with low-noise evaluation then returns mode means)
+    and the target networks are evaluated in `eval()` mode. Target critics (and the target actor) follow
+    `SoftUpdate(loss, tau=5e-4)` (5e-3 for MG). The rollout policy is
+    [`ArgmaxQPolicy`][manipagents.modules.critics.ArgmaxQPolicy] (100 candidates).
 
-    The bootstrap is cut by ``("next", "terminated")``. For n-step returns the batch
-    carries the discounted reward sum in ``("next", "reward")`` and the per-sample
-    discount ``gamma ** n`` in ``("next", "discount")`` (``gamma`` when that entry is
-    absent). ``infinite_horizon=True`` divides terminal rewards by ``1 - discount``
-    (robomimic ``algo.infinite_horizon``).
+    The bootstrap is cut by `("next", "terminated")`. For n-step returns the batch
+    carries the discounted reward sum in `("next", "reward")` and the per-sample
+    discount `gamma ** n` in `("next", "discount")` (`gamma` when that entry is
+    absent). `infinite_horizon=True` divides terminal rewards by `1 - discount`
+    (robomimic `algo.infinite_horizon`).
 
     Args:
-        action_sampler: :class:`~manipagents.modules.vae.VAE` over actions (latent 14,
-            ``output_squash="tanh"``; GMM prior for MH) or a
-            :class:`~manipagents.modules.critics.PolicySampler`.
+        action_sampler: [`VAE`][manipagents.modules.vae.VAE] over actions (latent 14,
+            `output_squash="tanh"`; GMM prior for MH) or a
+            [`PolicySampler`][manipagents.modules.critics.PolicySampler].
         qvalue_network: the critic ensemble (2 critics).
-        perturbation_actor: optional :class:`~manipagents.modules.critics.PerturbationActor`.
+        perturbation_actor: optional [`PerturbationActor`][manipagents.modules.critics.PerturbationActor].
         kl_weight: VAE KL weight (0.05 PH; 0.5 MH and MG).
-        ensemble_weight: ``lambda`` of the min/max mix (0.75).
+        ensemble_weight: `lambda` of the min/max mix (0.75).
         num_action_samples: sampler draws per next state for the target (10).
         gamma: discount (0.99), used when the batch has no discount entry.
-        infinite_horizon: scale terminal rewards by ``1 / (1 - discount)``.
-        loss_function: critic regression loss, ``"l2"`` (robomimic) or ``"smooth_l1"``.
+        infinite_horizon: scale terminal rewards by `1 / (1 - discount)`.
+        loss_function: critic regression loss, `"l2"` (robomimic) or `"smooth_l1"`.
 
     Examples:
         >>> import torch
@@ -156,7 +156,7 @@ class BCQLoss(LossModule):
         return value
 
     def action_sampler_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``loss_action_sampler`` and its diagnostics."""
+        """`loss_action_sampler` and its diagnostics."""
         action = self._get(tensordict, self.tensor_keys.action)
         if isinstance(self.action_sampler, VAE):
             terms = self.action_sampler.loss_terms(action, tensordict).apply(torch.mean, batch_size=[])
@@ -166,7 +166,7 @@ class BCQLoss(LossModule):
 
     @torch.no_grad()
     def target_value(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``y`` of the class docstring, ``[*B, 1]``."""
+        """`y` of the class docstring, `[*B, 1]`."""
         next_td = self._get(tensordict, "next")
         actor = self.actor_network if self.has_actor else None
         with evaluation_mode(self.action_sampler, self.qvalue_network, actor):
@@ -185,7 +185,7 @@ class BCQLoss(LossModule):
         )
 
     def qvalue_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``loss_qvalue`` and its diagnostics."""
+        """`loss_qvalue` and its diagnostics."""
         target = self.target_value(tensordict)
         q_pred = self.qvalue_network(tensordict, self._get(tensordict, self.tensor_keys.action))  # [N, *B, 1]
         td_loss = distance_loss(q_pred, target.expand_as(q_pred), self.loss_function)
@@ -193,7 +193,7 @@ class BCQLoss(LossModule):
         return loss, {"q_target": target.mean(), "q_pred": q_pred.detach().mean()}
 
     def actor_loss(self, tensordict: TensorDictBase) -> torch.Tensor:
-        """``loss_actor = -mean(Q_1(s, xi(s, a)))``, ``a`` drawn from the sampler (detached)."""
+        """`loss_actor = -mean(Q_1(s, xi(s, a)))`, `a` drawn from the sampler (detached)."""
         with torch.no_grad(), evaluation_mode(self.action_sampler):
             sampled = self.action_sampler.sample(tensordict, 1).squeeze(-2)
         perturbed = self.actor_network(tensordict, sampled)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Literal
 
 import torch
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
@@ -24,67 +25,71 @@ __all__ = ["CQLLoss"]
 class CQLLoss(LossModule):
     """CQL(H) with a SAC actor, twin critics and the Lagrange dual on the conservative weight.
 
-    Critics (``j = 1..N``, dataset ``(s, a, r, s')``, ``pi`` the actor). The conservative
-    term of critic ``j`` takes a log-sum-exp over ``3M`` actions per state
-    (``M = num_random``, 10): ``M`` uniform in ``[-1, 1]^|A|`` with log-density
-    ``log(0.5^|A|)``, ``M`` from ``pi(.|s)`` and ``M`` from ``pi(.|s')``, **all evaluated
-    at** ``s`` and importance-corrected by their (detached) log-densities:
+    Critics (`j = 1..N`, dataset `(s, a, r, s')`, `pi` the actor). The conservative
+    term of critic `j` takes a log-sum-exp over `3M` actions per state
+    (`M = num_random`, 10): `M` uniform in `[-1, 1]^|A|` with log-density
+    `log(0.5^|A|)`, `M` from `pi(.|s)` and `M` from `pi(.|s')`, **all evaluated
+    at** `s` and importance-corrected by their (detached) log-densities:
 
-    .. math::
+    $$
+    C_j = w\Big(\mathbb{E}_s \log \sum_{k=1}^{3M} \exp\big(Q_j(s, a_k) - \log \mu_k(a_k)\big)
+          - \mathbb{E}_{(s,a)} Q_j(s, a)\Big)
+    $$
 
-        C_j = w\\Big(\\mathbb{E}_s \\log \\sum_{k=1}^{3M} \\exp\\big(Q_j(s, a_k) - \\log \\mu_k(a_k)\\big)
-              - \\mathbb{E}_{(s,a)} Q_j(s, a)\\Big)
+    (`w = min_q_weight`; like robomimic and Kumar et al.'s code, the sum is not divided
+    by `3M`). With `alpha' = clamp(exp(log alpha'), 0, max_alpha_prime)` and
+    `tau = lagrange_threshold` (5):
 
-    (``w = min_q_weight``; like robomimic and Kumar et al.'s code, the sum is not divided
-    by ``3M``). With ``alpha' = clamp(exp(log alpha'), 0, max_alpha_prime)`` and
-    ``tau = lagrange_threshold`` (5):
+    * `loss_qvalue = sum_j [mean((Q_j(s, a) - y)^2) + alpha'.detach() * (C_j - tau)]`
+      with the deterministic backup `y = r + (1 - d) gamma min_j Q'_j(s', a')`,
+      `a' ~ pi(.|s')` (`- alpha log pi(a'|s')` added when `deterministic_backup=False`).
+      Optimiser over `loss.qvalue_network_params`, lr 1e-3 (1e-4 image).
+    * `loss_alpha_prime = -alpha' * mean_j(C_j.detach() - tau)`: reaches only
+      `loss.log_alpha_prime`; its optimiser uses the critic lr (robomimic).
+    * `loss_actor = mean(alpha.detach() * log pi(a~|s) - min_j Q_j(s, a~))` with
+      `a~ ~ pi(.|s)` reparameterised and the critics' parameters detached; for the
+      first `bc_start_steps` training calls `min_j Q_j` is replaced by
+      `log pi(a|s)` of the dataset action. Optimiser over
+      `loss.actor_network_params`, lr 3e-4 (1e-4 image).
+    * `loss_alpha = -mean(log alpha * (log pi(a~|s) + H_target).detach())`,
+      `H_target = -|A|` for `target_entropy="auto"` (robomimic's `"default"`): reaches
+      only `loss.log_alpha`; its optimiser uses the policy lr (robomimic).
 
-    * ``loss_qvalue = sum_j [mean((Q_j(s, a) - y)^2) + alpha'.detach() * (C_j - tau)]``
-      with the deterministic backup ``y = r + (1 - d) gamma min_j Q'_j(s', a')``,
-      ``a' ~ pi(.|s')`` (``- alpha log pi(a'|s')`` added when ``deterministic_backup=False``).
-      Optimiser over ``loss.qvalue_network_params``, lr 1e-3 (1e-4 image).
-    * ``loss_alpha_prime = -alpha' * mean_j(C_j.detach() - tau)``: reaches only
-      ``loss.log_alpha_prime``; its optimiser uses the critic lr (robomimic).
-    * ``loss_actor = mean(alpha.detach() * log pi(a~|s) - min_j Q_j(s, a~))`` with
-      ``a~ ~ pi(.|s)`` reparameterised and the critics' parameters detached; for the
-      first ``bc_start_steps`` training calls ``min_j Q_j`` is replaced by
-      ``log pi(a|s)`` of the dataset action. Optimiser over
-      ``loss.actor_network_params``, lr 3e-4 (1e-4 image).
-    * ``loss_alpha = -mean(log alpha * (log pi(a~|s) + H_target).detach())``,
-      ``H_target = -|A|``: reaches only ``loss.log_alpha``; its optimiser uses the policy
-      lr (robomimic).
-
-    Without Lagrange (``lagrange_threshold=None``) ``alpha'`` is the constant
-    ``cql_weight``, ``tau = 0`` and there is no ``loss_alpha_prime``. Target critics
-    follow ``SoftUpdate(loss, tau=5e-3)`` and are evaluated in ``eval()`` mode
-    (robomimic). Batch size 1024 low-dim, 8 image (Tables 14, 15). The rollout policy is
+    As in robomimic 0.3.0 (`algo/cql.py`), `target_entropy=None` switches the entropy
+    tuning off: `alpha` stays at `alpha_init` (robomimic: 1), `log_alpha` is a buffer
+    and there is no `loss_alpha`. A `lagrange_threshold` of `None` or below 0 switches
+    the dual off (robomimic's `target_q_gap`): `alpha'` is the constant `cql_weight`,
+    `tau = 0` and there is no `loss_alpha_prime`. Target critics follow
+    `SoftUpdate(loss, tau=5e-3)` and are evaluated in `eval()` mode (robomimic). Batch
+    size 1024 low-dim, 8 image (Tables 14, 15). The rollout policy is
     [`CQLPolicy`][manipagents.modules.CQLPolicy]. Bootstrapping, n-step discounts and
     `infinite_horizon` are handled as in [`BCQLoss`][manipagents.losses.BCQLoss]. Each term
     has its own method: `actor_loss`, `alpha_loss`, `qvalue_loss` and `alpha_prime_loss`
     (as TorchRL's `CQLLoss`); `in_keys` / `out_keys` list what the loss reads and returns.
 
-    Unlike TorchRL 0.14.1's ``CQLLoss``, the log-sum-exp runs over the ``3M`` actions of
-    a state (not over 3 values per sampled action), the ``pi(.|s')`` actions are scored
-    at ``s`` (not ``s'``), ``alpha'`` scales the critics' conservative term and
-    ``loss_alpha_prime`` does not reach the critics.
+    Unlike TorchRL 0.14.1's `CQLLoss`, the log-sum-exp runs over the `3M` actions of
+    a state (not over 3 values per sampled action), the `pi(.|s')` actions are scored
+    at `s` (not `s'`), `alpha'` scales the critics' conservative term and
+    `loss_alpha_prime` does not reach the critics.
 
     Args:
         actor_network: stochastic actor with `get_dist(td)` (tanh-Gaussian:
             [`make_tanh_gaussian_actor`][manipagents.modules.make_tanh_gaussian_actor]).
         qvalue_network: the critic ensemble.
-        gamma: discount (0.99) when the batch has no ``("next", "discount")``.
-        num_random: ``M``, actions per proposal distribution (10).
-        target_entropy: ``H_target``; ``"auto"`` for ``-|A|``.
-        alpha_init: initial entropy weight (1).
-        lagrange_threshold: ``tau`` (5); ``None`` for a fixed ``cql_weight``.
-        cql_weight: fixed ``alpha'`` without Lagrange.
-        alpha_prime_init: initial ``alpha'`` with Lagrange (1).
-        max_alpha_prime: upper clamp of ``alpha'`` (1e6, robomimic).
-        min_q_weight: ``w`` (1).
+        gamma: discount (0.99) when the batch has no `("next", "discount")`.
+        num_random: `M`, actions per proposal distribution (10).
+        target_entropy: `H_target`: `"auto"` for `-|A|`, a number, or `None` for a fixed
+            `alpha` (no entropy tuning).
+        alpha_init: initial entropy weight, the constant one with `target_entropy=None` (1).
+        lagrange_threshold: `tau` (5); `None` or a negative value for a fixed `cql_weight`.
+        cql_weight: fixed `alpha'` without Lagrange.
+        alpha_prime_init: initial `alpha'` with Lagrange (1).
+        max_alpha_prime: upper clamp of `alpha'` (1e6, robomimic).
+        min_q_weight: `w` (1).
         deterministic_backup: drop the entropy term from the target (True).
         bc_start_steps: training calls that use the BC actor objective (0).
-        infinite_horizon: scale terminal rewards by ``1 / (1 - discount)``.
-        loss_function: critic regression loss, ``"l2"`` (robomimic) or ``"smooth_l1"``.
+        infinite_horizon: scale terminal rewards by `1 / (1 - discount)`.
+        loss_function: critic regression loss, `"l2"` (robomimic) or `"smooth_l1"`.
 
     Examples:
         >>> import torch
@@ -124,7 +129,7 @@ class CQLLoss(LossModule):
         *,
         gamma: float = 0.99,
         num_random: int = 10,
-        target_entropy: float | str = "auto",
+        target_entropy: float | Literal["auto"] | None = "auto",
         alpha_init: float = 1.0,
         lagrange_threshold: float | None = 5.0,
         cql_weight: float = 1.0,
@@ -139,12 +144,20 @@ class CQLLoss(LossModule):
         super().__init__()
         if num_random < 1:
             raise ValueError(f"num_random must be at least 1, got {num_random}")
-        if target_entropy != "auto" and not isinstance(target_entropy, (int, float)):
-            raise ValueError(f"target_entropy must be 'auto' or a number, got {target_entropy!r}")
+        if target_entropy not in ("auto", None) and (
+            isinstance(target_entropy, bool) or not isinstance(target_entropy, (int, float))
+        ):
+            raise ValueError(
+                f"target_entropy must be 'auto', a number or None (fixed alpha), got {target_entropy!r}"
+            )
         self.convert_to_functional(actor_network, "actor_network")
         self.convert_to_functional(qvalue_network, "qvalue_network", create_target_params=True)
-        self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
-        self.with_lagrange = lagrange_threshold is not None
+        self.automatic_entropy_tuning = target_entropy is not None
+        if self.automatic_entropy_tuning:
+            self.log_alpha = nn.Parameter(torch.tensor(math.log(alpha_init)))
+        else:
+            self.register_buffer("log_alpha", torch.tensor(math.log(alpha_init)))
+        self.with_lagrange = lagrange_threshold is not None and lagrange_threshold >= 0
         if self.with_lagrange:
             self.log_alpha_prime = nn.Parameter(torch.tensor(math.log(alpha_prime_init)))
         self.register_buffer("num_updates", torch.zeros((), dtype=torch.long))
@@ -172,7 +185,12 @@ class CQLLoss(LossModule):
     @property
     def out_keys(self) -> list[str]:
         """The loss terms and diagnostics returned."""
-        terms = ["loss_actor", "loss_qvalue", "loss_alpha", *(["loss_alpha_prime"] if self.with_lagrange else [])]
+        terms = [
+            "loss_actor",
+            "loss_qvalue",
+            *(["loss_alpha"] if self.automatic_entropy_tuning else []),
+            *(["loss_alpha_prime"] if self.with_lagrange else []),
+        ]
         return [*terms, "alpha", "alpha_prime", "entropy", "conservative_term", "q_data", "q_target"]
 
     def _get(self, tensordict: TensorDictBase, key: NestedKey) -> torch.Tensor:
@@ -183,7 +201,7 @@ class CQLLoss(LossModule):
 
     @property
     def alpha_prime(self) -> torch.Tensor:
-        """``alpha' = clamp(exp(log alpha'), 0, max_alpha_prime)``, or the fixed ``cql_weight``."""
+        """`alpha' = clamp(exp(log alpha'), 0, max_alpha_prime)`, or the fixed `cql_weight`."""
         if not self.with_lagrange:
             return torch.tensor(self.cql_weight, device=self.log_alpha.device)
         return self.log_alpha_prime.exp().clamp(0.0, self.max_alpha_prime)
@@ -199,9 +217,9 @@ class CQLLoss(LossModule):
         following: torch.distributions.Distribution,
         action: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The ``3M`` actions ``[*B, 3M, A]`` scored at ``s`` and their log-densities ``[*B, 3M]`` (detached).
+        """The `3M` actions `[*B, 3M, A]` scored at `s` and their log-densities `[*B, 3M]` (detached).
 
-        Order: ``M`` uniform in ``[-1, 1]^A``, ``M`` from ``pi(.|s)``, ``M`` from ``pi(.|s')``.
+        Order: `M` uniform in `[-1, 1]^A`, `M` from `pi(.|s)`, `M` from `pi(.|s')`.
         """
         m, action_dim = self.num_random, action.shape[-1]
         uniform = torch.rand(*action.shape[:-1], m, action_dim, dtype=action.dtype, device=action.device) * 2 - 1
@@ -216,25 +234,25 @@ class CQLLoss(LossModule):
     def conservative_term(
         self, q_proposals: torch.Tensor, log_densities: torch.Tensor, q_data: torch.Tensor
     ) -> torch.Tensor:
-        """``C_j`` per critic, ``[N]``.
+        """`C_j` per critic, `[N]`.
 
-        From ``Q_j(s, a_k)`` ``[N, *B, 3M, 1]``, the proposals' log-densities ``[*B, 3M]``
-        and ``Q_j(s, a)`` on the dataset actions ``[N, *B, 1]``.
+        From `Q_j(s, a_k)` `[N, *B, 3M, 1]`, the proposals' log-densities `[*B, 3M]`
+        and `Q_j(s, a)` on the dataset actions `[N, *B, 1]`.
         """
         logsumexp = torch.logsumexp(q_proposals.squeeze(-1) - log_densities, dim=-1)
         return self.min_q_weight * (logsumexp.flatten(1).mean(1) - q_data.flatten(1).mean(1))
 
     def target_entropy_value(self, action_dim: int) -> float:
-        """``H_target``: ``-|A|`` for ``target_entropy="auto"``."""
+        """`H_target`: `-|A|` for `target_entropy="auto"`."""
         return -float(action_dim) if self.target_entropy == "auto" else float(self.target_entropy)
 
     def actor_loss(
         self, tensordict: TensorDictBase, current: torch.distributions.Distribution
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """``loss_actor`` and ``log pi(a~|s)`` of its reparameterised sample ``a~ ~ pi(.|s)``.
+        """`loss_actor` and `log pi(a~|s)` of its reparameterised sample `a~ ~ pi(.|s)`.
 
         The critics are evaluated with detached parameters; during the first
-        ``bc_start_steps`` training calls ``min_j Q_j`` is replaced by ``log pi(a|s)`` of the
+        `bc_start_steps` training calls `min_j Q_j` is replaced by `log pi(a|s)` of the
         dataset action.
         """
         alpha = self.log_alpha.detach().exp()
@@ -247,13 +265,13 @@ class CQLLoss(LossModule):
         return (alpha * log_prob - baseline).mean(), log_prob
 
     def alpha_loss(self, log_prob: torch.Tensor, action_dim: int) -> torch.Tensor:
-        """``loss_alpha = -mean(log alpha * (log pi(a~|s) + H_target).detach())``."""
+        """`loss_alpha = -mean(log alpha * (log pi(a~|s) + H_target).detach())`."""
         return -(self.log_alpha * (log_prob.detach() + self.target_entropy_value(action_dim))).mean()
 
     @torch.no_grad()
     def target_value(self, tensordict: TensorDictBase, following: torch.distributions.Distribution) -> torch.Tensor:
-        """``y = r + (1 - d) gamma min_j Q'_j(s', a')``, ``a' ~ pi(.|s')`` (``- alpha log pi(a'|s')`` inside
-        the min without the deterministic backup), ``[*B, 1]``."""
+        """`y = r + (1 - d) gamma min_j Q'_j(s', a')`, `a' ~ pi(.|s')` (`- alpha log pi(a'|s')` inside
+        the min without the deterministic backup), `[*B, 1]`."""
         next_td = self._get(tensordict, "next")
         next_action, next_log_prob = rsample_and_log_prob(following)
         with evaluation_mode(self.qvalue_network):
@@ -275,7 +293,7 @@ class CQLLoss(LossModule):
         current: torch.distributions.Distribution,
         following: torch.distributions.Distribution,
     ) -> tuple[torch.Tensor, torch.Tensor, dict[str, torch.Tensor]]:
-        """``loss_qvalue``, the conservative terms ``C_j`` ``[N]`` and the critics' diagnostics."""
+        """`loss_qvalue`, the conservative terms `C_j` `[N]` and the critics' diagnostics."""
         action = self._get(tensordict, self.tensor_keys.action)
         target = self.target_value(tensordict, following)
         proposals, log_densities = self._proposal_actions(current, following, action)
@@ -288,12 +306,12 @@ class CQLLoss(LossModule):
         return loss, conservative, info
 
     def alpha_prime_loss(self, conservative: torch.Tensor) -> torch.Tensor:
-        """``loss_alpha_prime = -alpha' * mean_j(C_j.detach() - tau)`` (Lagrange only)."""
+        """`loss_alpha_prime = -alpha' * mean_j(C_j.detach() - tau)` (Lagrange only)."""
         return -(self.alpha_prime * (conservative.detach() - self.threshold)).mean()
 
     @property
     def threshold(self) -> float:
-        """``tau`` of the Lagrange dual (0 without it)."""
+        """`tau` of the Lagrange dual (0 without it)."""
         return self.lagrange_threshold if self.with_lagrange else 0.0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
@@ -306,12 +324,13 @@ class CQLLoss(LossModule):
         out = {
             "loss_actor": loss_actor,
             "loss_qvalue": loss_qvalue,
-            "loss_alpha": self.alpha_loss(log_prob, action_dim),
             "alpha": self.log_alpha.detach().exp(),
             "alpha_prime": self.alpha_prime.detach(),
             "entropy": -log_prob.detach().mean(),
             **qvalue_info,
         }
+        if self.automatic_entropy_tuning:
+            out["loss_alpha"] = self.alpha_loss(log_prob, action_dim)
         if self.with_lagrange:
             out["loss_alpha_prime"] = self.alpha_prime_loss(conservative)
         if self.training:

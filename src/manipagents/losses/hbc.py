@@ -1,16 +1,16 @@
 """Hierarchical Behavioural Cloning (robomimic App. C.1, Table 12; Mandlekar et al. 2020).
 
 HBC learns a high-level subgoal planner and a low-level goal-conditioned policy from
-``[B, T]`` windows whose ``("goal", ...)`` entry holds the observation ``H`` steps
+`[B, T]` windows whose `("goal", ...)` entry holds the observation `H` steps
 after the window's first step (clamped at the episode's last frame): the
-``"subgoal"`` samples of :func:`~manipagents.data.make_replay_buffer`.
+`"subgoal"` samples of [`make_replay_buffer`][manipagents.data.make_replay_buffer].
 
-* planner (a :class:`~manipagents.modules.hierarchical.SubgoalPlanner`, a cVAE with a
+* planner (a [`SubgoalPlanner`][manipagents.modules.hierarchical.SubgoalPlanner], a cVAE with a
   learned GMM prior) on the window's first step:
-  ``L_planner = mean_b [rec(s_{t+H}, s_t) + beta * KL(q(z | s_{t+H}, s_t) || p(z | s_t))]``;
+  `L_planner = mean_b [rec(s_{t+H}, s_t) + beta * KL(q(z | s_{t+H}, s_t) || p(z | s_t))]`;
 * actor (a goal-conditioned BC-RNN) on the whole window:
-  ``L_actor = sum_{b,t} m_bt ||pi^L(s_{b,<=t}, sg_b) - a_bt||^2 / sum_{b,t} m_bt``
-  (:class:`~manipagents.losses.BCRNNLoss` with the goal among its inputs).
+  `L_actor = sum_{b,t} m_bt ||pi^L(s_{b,<=t}, sg_b) - a_bt||^2 / sum_{b,t} m_bt`
+  ([`BCRNNLoss`][manipagents.losses.BCRNNLoss] with the goal among its inputs).
 """
 
 from __future__ import annotations
@@ -36,34 +36,34 @@ HBC_MODES = ("separate", "cascade")
 class HBCLoss(LossModule):
     """HBC: subgoal-planner cVAE and goal-conditioned recurrent actor, trained side by side.
 
-    With ``s_t`` the first step of each ``[B, T]`` window and ``sg = s_{t+H}`` its
-    ``("goal", ...)`` entry:
+    With `s_t` the first step of each `[B, T]` window and `sg = s_{t+H}` its
+    `("goal", ...)` entry:
 
-    .. math::
+    $$
+    L_{planner} = \\mathrm{mean}_b \\big[\\mathrm{rec}(\\hat{sg}, sg) + \\beta\\,
+        \\mathrm{KL}(q(z \\mid sg, s_t) \\,\\|\\, p(z \\mid s_t))\\big], \\qquad
+    L_{actor} = \\frac{\\sum_{b,t} m_{bt}\\, \\ell(\\pi^L(s_{b,\\le t}, g_b), a_{bt})}{\\sum_{b,t} m_{bt}}
+    $$
 
-        L_{planner} = \\mathrm{mean}_b \\big[\\mathrm{rec}(\\hat{sg}, sg) + \\beta\\,
-            \\mathrm{KL}(q(z \\mid sg, s_t) \\,\\|\\, p(z \\mid s_t))\\big], \\qquad
-        L_{actor} = \\frac{\\sum_{b,t} m_{bt}\\, \\ell(\\pi^L(s_{b,\\le t}, g_b), a_{bt})}{\\sum_{b,t} m_{bt}}
-
-    where ``rec`` is the planner's per-entry mean squared error (robomimic's
-    reconstruction loss), ``beta = kl_weight`` (5e-4), ``m`` the window's validity
-    mask and ``l`` the actor's BC loss (MSE for the deterministic head of Table 12).
+    where `rec` is the planner's per-entry mean squared error (robomimic's
+    reconstruction loss), `beta = kl_weight` (5e-4), `m` the window's validity
+    mask and `l` the actor's BC loss (MSE for the deterministic head of Table 12).
     The planner reconstructs the low-dimensional observation entries of the subgoal
-    (:attr:`SubgoalPlanner.subgoal_keys`), which are also the actor's goal.
+    (`SubgoalPlanner.subgoal_keys`), which are also the actor's goal.
 
-    The actor's goal ``g`` is, with ``mode="separate"`` (the paper's, default), the
-    dataset subgoal ``sg``; with ``mode="cascade"``, one subgoal sampled from the
-    planner's prior at ``s_t`` (no gradient into the planner, planner in ``eval()``), so
-    the actor learns to follow the planner's own proposals (robomimic ``algo.mode``).
+    The actor's goal `g` is, with `mode="separate"` (the paper's, default), the
+    dataset subgoal `sg`; with `mode="cascade"`, one subgoal sampled from the
+    planner's prior at `s_t` (no gradient into the planner, planner in `eval()`), so
+    the actor learns to follow the planner's own proposals (robomimic `algo.mode`).
 
     The terms, each owned by its own optimiser (the terms reach disjoint parameters):
 
-    * ``loss_planner`` — optimiser over ``loss.planner.parameters()`` (lr 1e-3);
-    * ``loss_actor`` — optimiser over ``loss.actor_network.parameters()`` (lr 1e-3).
+    * `loss_planner` — optimiser over `loss.planner.parameters()` (lr 1e-3);
+    * `loss_actor` — optimiser over `loss.actor_network.parameters()` (lr 1e-3).
 
-    Detached diagnostics: ``planner_reconstruction_loss``, ``planner_kl_loss``,
-    ``planner_encoder_variance`` and the actor's BC diagnostics (e.g. ``l2``). The
-    rollout policy is :class:`~manipagents.modules.hierarchical.HierarchicalPolicy`
+    Detached diagnostics: `planner_reconstruction_loss`, `planner_kl_loss`,
+    `planner_encoder_variance` and the actor's BC diagnostics (e.g. `l2`). The
+    rollout policy is [`HierarchicalPolicy`][manipagents.modules.hierarchical.HierarchicalPolicy]
     with the planner itself as proposer.
 
     Args:
@@ -102,10 +102,10 @@ class HBCLoss(LossModule):
         """Batch entries read by the loss.
 
         Attributes:
-            action: the demonstrated action. Defaults to ``"action"``.
-            mask: True on the valid window steps. Defaults to ``"mask"``.
-            goal: the subgoal observation entries (``goal / "observation" / ...``).
-                Defaults to ``"goal"``.
+            action: the demonstrated action. Defaults to `"action"`.
+            mask: True on the valid window steps. Defaults to `"mask"`.
+            goal: the subgoal observation entries (`goal / "observation" / ...`).
+                Defaults to `"goal"`.
         """
 
         action: NestedKey = "action"
@@ -138,7 +138,7 @@ class HBCLoss(LossModule):
         return self.actor_loss.actor_network
 
     def _forward_value_estimator_keys(self, **kwargs) -> None:
-        """``set_keys`` forwards ``action`` and ``mask`` to the actor's BC-RNN loss."""
+        """`set_keys` forwards `action` and `mask` to the actor's BC-RNN loss."""
         self.actor_loss.set_keys(**{k: v for k, v in kwargs.items() if k in ("action", "mask")})
 
     @property
@@ -167,14 +167,14 @@ class HBCLoss(LossModule):
             )
 
     def planner_loss(self, tensordict: TensorDictBase) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """``loss_planner`` on the windows' first steps, and its diagnostics."""
+        """`loss_planner` on the windows' first steps, and its diagnostics."""
         first = tensordict[..., 0]
         terms = self.planner.loss_terms(first.get(self.tensor_keys.goal), first).apply(torch.mean, batch_size=[])
         loss = terms["reconstruction_loss"] + self.kl_weight * terms["kl_loss"]
         return loss, {f"planner_{key}": value.detach() for key, value in terms.items()}
 
     def actor_batch(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The actor's windows: the dataset subgoal (``"separate"``) or a planner sample (``"cascade"``) as goal."""
+        """The actor's windows: the dataset subgoal (`"separate"`) or a planner sample (`"cascade"`) as goal."""
         if self.mode == "separate":
             return tensordict
         first = tensordict[..., 0]

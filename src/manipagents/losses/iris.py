@@ -1,10 +1,10 @@
 """Implicit Reinforcement without Interaction at Scale (robomimic App. C.4, Table 13; Mandlekar et al. 2020).
 
-IRIS is HBC (:class:`~manipagents.losses.HBCLoss`) whose high level also learns a BCQ
-value (:class:`~manipagents.losses.BCQLoss`) from the dataset's transitions; at rollout
-time the planner proposes ``N`` subgoals and the one of highest value
-``V(sg) = max_a Q_1(sg, a)`` is followed
-(:class:`~manipagents.modules.hierarchical.ValueGuidedPlanner`).
+IRIS is HBC ([`HBCLoss`][manipagents.losses.HBCLoss]) whose high level also learns a BCQ
+value ([`BCQLoss`][manipagents.losses.BCQLoss]) from the dataset's transitions; at rollout
+time the planner proposes `N` subgoals and the one of highest value
+`V(sg) = max_a Q_1(sg, a)` is followed
+([`ValueGuidedPlanner`][manipagents.modules.hierarchical.ValueGuidedPlanner]).
 """
 
 from __future__ import annotations
@@ -27,32 +27,32 @@ __all__ = ["IRISLoss"]
 class IRISLoss(HBCLoss):
     """HBC's planner and actor terms plus a BCQ value trained on the windows' first transitions.
 
-    One batch serves all three networks: ``[B, T]`` subgoal windows (``T >= 2``, sample
-    kind ``"subgoal"``). The planner and actor terms are :class:`HBCLoss`'s. The value
+    One batch serves all three networks: `[B, T]` subgoal windows (`T >= 2`, sample
+    kind `"subgoal"`). The planner and actor terms are `HBCLoss`'s. The value
     is trained on the transition each window starts with,
 
-    ``(s_t, a_t, r_t, d_t, s_{t+1}) = (obs[:, 0], action[:, 0], reward[:, 0], terminated[:, 0], obs[:, 1])``,
+    `(s_t, a_t, r_t, d_t, s_{t+1}) = (obs[:, 0], action[:, 0], reward[:, 0], terminated[:, 0], obs[:, 1])`,
 
     which is the dataset's own transition: the second window step is the next frame,
     and at an episode's last frame the window repeats that frame, which is also what the
     dataset stores as its next observation there (the bootstrap is cut by
-    ``terminated`` when the episode ended in the task's terminal state). The transitions
-    are thus drawn uniformly over the frames, as a ``"transition"`` sampler would; the
-    value uses 1-step returns (robomimic IRIS: ``n_step = 1``).
+    `terminated` when the episode ended in the task's terminal state). The transitions
+    are thus drawn uniformly over the frames, as a `"transition"` sampler would; the
+    value uses 1-step returns (robomimic IRIS: `n_step = 1`).
 
     Terms, each owned by its own optimiser:
 
-    * ``loss_planner`` (planner, lr 1e-3) and ``loss_actor`` (actor, lr 1e-3), as in HBC;
-    * ``loss_value_action_sampler`` — the BCQ action-sampler VAE (lr 1e-4, KL weight 0.5;
-      0.05 for MH), over ``loss.value_loss.action_sampler_params``;
-    * ``loss_value_qvalue`` — the 2 critics (lr 1e-3; 1e-4 for MH), over
-      ``loss.value_loss.qvalue_network_params``;
-    * ``loss_value_actor`` — only with a perturbation actor (MG), over
-      ``loss.value_loss.actor_network_params`` (lr 1e-3).
+    * `loss_planner` (planner, lr 1e-3) and `loss_actor` (actor, lr 1e-3), as in HBC;
+    * `loss_value_action_sampler` — the BCQ action-sampler VAE (lr 1e-4, KL weight 0.5;
+      0.05 for MH), over `loss.value_loss.action_sampler_params`;
+    * `loss_value_qvalue` — the 2 critics (lr 1e-3; 1e-4 for MH), over
+      `loss.value_loss.qvalue_network_params`;
+    * `loss_value_actor` — only with a perturbation actor (MG), over
+      `loss.value_loss.actor_network_params` (lr 1e-3).
 
-    The value's targets follow ``SoftUpdate(loss.value_loss, tau)`` (5e-4; 5e-3 for MG).
-    The value's diagnostics are prefixed with ``value_`` (``value_q_target``, ...).
-    :meth:`state_value` builds the subgoal scorer of the rollout policy.
+    The value's targets follow `SoftUpdate(loss.value_loss, tau)` (5e-4; 5e-3 for MG).
+    The value's diagnostics are prefixed with `value_` (`value_q_target`, ...).
+    `state_value` builds the subgoal scorer of the rollout policy.
 
     Args:
         planner, actor_loss, kl_weight, mode: as in [`HBCLoss`][manipagents.losses.HBCLoss].
@@ -123,7 +123,7 @@ class IRISLoss(HBCLoss):
         return [*super().out_keys, *map(self.value_term, self.value_loss.out_keys)]
 
     def value_transitions(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """The ``[B]`` transitions the windows start with (see the class docstring)."""
+        """The `[B]` transitions the windows start with (see the class docstring)."""
         if tensordict.shape[-1] < 2:
             raise ValueError(
                 f"IRISLoss derives the value's transitions from windows of at least 2 steps, got {tensordict.shape[-1]}"
@@ -142,7 +142,7 @@ class IRISLoss(HBCLoss):
         return transitions
 
     def state_value(self, num_action_samples: int = 100) -> BCQStateValue:
-        """``V(s) = max_a Q_1(s, a)`` over ``num_action_samples`` sampled (and perturbed) actions, sharing this loss's networks."""
+        """`V(s) = max_a Q_1(s, a)` over `num_action_samples` sampled (and perturbed) actions, sharing this loss's networks."""
         value = self.value_loss
         return BCQStateValue(
             value.action_sampler,
@@ -153,8 +153,8 @@ class IRISLoss(HBCLoss):
 
     @staticmethod
     def value_term(name: str) -> str:
-        """Where a :class:`BCQLoss` entry appears in this loss's output: ``loss_qvalue`` → ``loss_value_qvalue``,
-        ``q_target`` → ``value_q_target``."""
+        """Where a `BCQLoss` entry appears in this loss's output: `loss_qvalue` → `loss_value_qvalue`,
+        `q_target` → `value_q_target`."""
         return f"loss_value_{name.removeprefix('loss_')}" if name.startswith("loss_") else f"value_{name}"
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

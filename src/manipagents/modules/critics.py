@@ -1,20 +1,20 @@
 """Q-functions and Q-guided action selection for offline RL (robomimic App. C.2, C.3, D.1).
 
-* :class:`QNetwork` — ``Q(s, a) = MLP([phi(s), a])``, ``phi`` an
-  :class:`~manipagents.modules.ObservationEncoder`.
-* :class:`QEnsemble` — ``N`` critics of one architecture with stacked parameters,
+* `QNetwork` — `Q(s, a) = MLP([phi(s), a])`, `phi` an
+  [`ObservationEncoder`][manipagents.modules.ObservationEncoder].
+* `QEnsemble` — `N` critics of one architecture with stacked parameters,
   evaluated member by member on views of them. A loss registers it with
-  ``convert_to_functional(ensemble, "qvalue_network", create_target_params=True)``, so
-  ``torchrl.objectives.SoftUpdate`` maintains the target copy.
-* :class:`PerturbationActor` — BCQ's ``xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)``.
-* :class:`PolicySampler` — draws candidate actions from a stochastic actor (the GMM
+  `convert_to_functional(ensemble, "qvalue_network", create_target_params=True)`, so
+  `torchrl.objectives.SoftUpdate` maintains the target copy.
+* `PerturbationActor` — BCQ's `xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)`.
+* `PolicySampler` — draws candidate actions from a stochastic actor (the GMM
   sampler of robomimic Table 19).
-* :class:`ArgmaxQPolicy` — BCQ's rollout policy: sample candidates, optionally perturb
-  them, act with the one of highest ``Q_1``.
+* `ArgmaxQPolicy` — BCQ's rollout policy: sample candidates, optionally perturb
+  them, act with the one of highest `Q_1`.
 
 Observations are read from a TensorDict holding the encoder's keys (the batch itself
-for ``s``, ``batch["next"]`` for ``s'``). The action may carry extra sample dimensions
-after the observation's batch dimensions (observation ``[B]``, actions ``[B, K, A]``):
+for `s`, `batch["next"]` for `s'`). The action may carry extra sample dimensions
+after the observation's batch dimensions (observation `[B]`, actions `[B, K, A]`):
 observation features are then computed once per state and broadcast over the samples.
 """
 
@@ -51,9 +51,9 @@ __all__ = [
 
 
 def cat_broadcast(features: torch.Tensor, tensor: torch.Tensor, *, features_first: bool = True) -> torch.Tensor:
-    """Concatenate ``features [*B, F]``, broadcast over ``tensor [*B, *S, D]``, with ``tensor`` on the last dim.
+    """Concatenate `features [*B, F]`, broadcast over `tensor [*B, *S, D]`, with `tensor` on the last dim.
 
-    ``[features, tensor]`` by default, ``[tensor, features]`` with ``features_first=False``.
+    `[features, tensor]` by default, `[tensor, features]` with `features_first=False`.
     """
     extra = tensor.ndim - features.ndim
     if extra < 0 or tensor.shape[: features.ndim - 1] != features.shape[:-1]:
@@ -68,7 +68,7 @@ def cat_broadcast(features: torch.Tensor, tensor: torch.Tensor, *, features_firs
 
 @contextmanager
 def evaluation_mode(*modules: nn.Module | None) -> Iterator[None]:
-    """Run ``modules`` in ``eval()`` mode (centre crops, running batch-norm statistics, low-noise heads), then restore.
+    """Run `modules` in `eval()` mode (centre crops, running batch-norm statistics, low-noise heads), then restore.
 
     robomimic keeps target networks in eval mode and samples BCQ's action proposals in
     eval mode.
@@ -85,13 +85,13 @@ def evaluation_mode(*modules: nn.Module | None) -> Iterator[None]:
 
 
 class QNetwork(nn.Module):
-    """``Q(s, a) = MLP([phi(s), a])`` → ``[..., 1]`` (robomimic App. D.1: ReLU MLP, linear output).
+    """`Q(s, a) = MLP([phi(s), a])` → `[..., 1]` (robomimic App. D.1: ReLU MLP, linear output).
 
     Args:
         obs_shapes: observation entries and their shapes (images HWC).
         action_dim: size of the action (or of whatever the critic scores, e.g. a subgoal).
         hidden_dims: MLP hidden sizes ((300, 400); (1024, 1024) for MH, Table 10).
-        **encoder_kwargs: options of :class:`~manipagents.modules.ObservationEncoder`.
+        **encoder_kwargs: options of [`ObservationEncoder`][manipagents.modules.ObservationEncoder].
 
     Examples:
         >>> import torch
@@ -124,21 +124,21 @@ class QNetwork(nn.Module):
 
 
 class QEnsemble(nn.Module):
-    """``N`` critics with stacked parameters, evaluated member by member.
+    """`N` critics with stacked parameters, evaluated member by member.
 
-    ``ensemble(observation, action)`` returns ``[N, *B, *S, 1]``;
-    ``ensemble(observation, action, member=i)`` evaluates critic ``i`` alone
-    (``[*B, *S, 1]``). The stacked parameters live in :attr:`params` (a
-    ``TensorDictParams`` of batch size ``[N]``). Other values of them (a loss's target
-    or detached ``qvalue_network_params``) are evaluated with
-    ``ensemble(observation, action, params=td)``, ``td`` laid out as
-    ``TensorDict.from_module(ensemble)``; swapping them in with ``td.to_module(ensemble)``
+    `ensemble(observation, action)` returns `[N, *B, *S, 1]`;
+    `ensemble(observation, action, member=i)` evaluates critic `i` alone
+    (`[*B, *S, 1]`). The stacked parameters live in `params` (a
+    `TensorDictParams` of batch size `[N]`). Other values of them (a loss's target
+    or detached `qvalue_network_params`) are evaluated with
+    `ensemble(observation, action, params=td)`, `td` laid out as
+    `TensorDict.from_module(ensemble)`; swapping them in with `td.to_module(ensemble)`
     works as for any module, at about 0.2 ms more per call.
 
     Each member runs one shared computation module on views of its slice of the
-    stacked entries (what ``params[i].to_module(module)`` does, without that call's
-    bookkeeping), so its linear layers are the fused ``addmm`` kernels of a plain
-    module. Under ``torch.vmap`` they became a batched matmul plus a separate bias add:
+    stacked entries (what `params[i].to_module(module)` does, without that call's
+    bookkeeping), so its linear layers are the fused `addmm` kernels of a plain
+    module. Under `torch.vmap` they became a batched matmul plus a separate bias add:
     on CPU the vmapped ensemble took about 1.2x as long for BCQ's 10-sample target
     (2 critics of 300x400 on 100 x 10 state-action pairs).
 
@@ -183,14 +183,14 @@ class QEnsemble(nn.Module):
         member: int | None = None,
         params: TensorDictBase | None = None,
     ) -> torch.Tensor:
-        """Critic values ``[N, *B, *S, 1]`` (``[*B, *S, 1]`` for one ``member``).
+        """Critic values `[N, *B, *S, 1]` (`[*B, *S, 1]` for one `member`).
 
-        ``params`` evaluates other values of the stacked entries: the
-        ``TensorDict.from_module(ensemble)`` layout a loss keeps (its target or detached
-        ``qvalue_network_params``), without swapping them into the module.
+        `params` evaluates other values of the stacked entries: the
+        `TensorDict.from_module(ensemble)` layout a loss keeps (its target or detached
+        `qvalue_network_params`), without swapping them into the module.
         """
         # Each critic runs the computation module on views of the stacked entries:
-        # what ``params[i].to_module(base)`` does, without its per-call bookkeeping.
+        # what `params[i].to_module(base)` does, without its per-call bookkeeping.
         stacked = self.params if params is None else params.get("params")
         items = [(self._slots[key], value) for key, value in stacked.items(True, True)]
         if member is None:  # one unbind per entry: its backward stacks the members' gradients in one copy
@@ -217,14 +217,14 @@ def make_qvalue_ensemble(
     hidden_dims: Sequence[int] = (300, 400),
     **encoder_kwargs: Any,
 ) -> QEnsemble:
-    """``num_critics`` independently initialised :class:`QNetwork` s stacked into a :class:`QEnsemble`."""
+    """`num_critics` independently initialised `QNetwork` s stacked into a `QEnsemble`."""
     return QEnsemble([QNetwork(obs_shapes, action_dim, hidden_dims, **encoder_kwargs) for _ in range(num_critics)])
 
 
 class PerturbationActor(nn.Module):
-    """BCQ perturbation ``xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)`` (App. C.2, scale 0.05).
+    """BCQ perturbation `xi(s, a) = clamp(a + scale * tanh(MLP([phi(s), a])), -1, 1)` (App. C.2, scale 0.05).
 
-    Trained to maximise ``Q_1(s, xi(s, a))`` for ``a`` drawn from the action sampler.
+    Trained to maximise `Q_1(s, xi(s, a))` for `a` drawn from the action sampler.
 
     Examples:
         >>> import torch
@@ -259,12 +259,12 @@ class PerturbationActor(nn.Module):
 
 
 class ActionSampler(Protocol):
-    """Anything that proposes ``n`` candidate actions per state: the VAE or a :class:`PolicySampler`."""
+    """Anything that proposes `n` candidate actions per state: the VAE or a `PolicySampler`."""
 
     in_keys: list[NestedKey]
 
     def sample(self, condition: TensorDictBase, n: int) -> torch.Tensor:
-        """``[*B, n, A]`` candidates for the states in ``condition`` (batch ``[*B]``)."""
+        """`[*B, n, A]` candidates for the states in `condition` (batch `[*B]`)."""
 
 
 class PolicySampler(nn.Module):
@@ -272,15 +272,15 @@ class PolicySampler(nn.Module):
 
     A recurrent actor (e.g. BC-RNN's) takes one step from the recurrent state held in
     the condition (a rollout carries it, see
-    :class:`~manipagents.modules.RNNHorizonPolicy`) and writes its next state to
-    :attr:`out_keys` there, so that a rollout policy ranking its samples keeps the
+    [`RNNHorizonPolicy`][manipagents.modules.RNNHorizonPolicy]) and writes its next state to
+    `out_keys` there, so that a rollout policy ranking its samples keeps the
     actor's memory; without a stored state every state is scored from a zero state, as
-    at the first step of an episode (the ``s'`` of a transition batch). A missing
-    ``"is_init"`` counts as an episode start.
+    at the first step of an episode (the `s'` of a transition batch). A missing
+    `"is_init"` counts as an episode start.
 
     Args:
-        actor: a probabilistic TensorDict actor with ``get_dist(td)``, e.g.
-            ``make_actor(obs_shapes, 7, head="gmm")`` (feed-forward or recurrent).
+        actor: a probabilistic TensorDict actor with `get_dist(td)`, e.g.
+            `make_actor(obs_shapes, 7, head="gmm")` (feed-forward or recurrent).
 
     Examples:
         >>> import torch
@@ -317,7 +317,7 @@ class PolicySampler(nn.Module):
         return dist
 
     def log_prob(self, condition: TensorDictBase, action: torch.Tensor) -> torch.Tensor:
-        """``log pi(a | s)``, ``[*B]``, under the trained distribution (low-noise evaluation off)."""
+        """`log pi(a | s)`, `[*B]`, under the trained distribution (low-noise evaluation off)."""
         with set_low_noise_eval(self.actor, False):
             return self.distribution(condition).log_prob(action)
 
@@ -326,19 +326,19 @@ class PolicySampler(nn.Module):
 
 
 class ArgmaxQPolicy(TensorDictModuleBase):
-    """BCQ rollout policy (App. C.2): ``a = argmax_{a_i} Q_1(s, a_i)`` over ``num_samples`` candidates.
+    """BCQ rollout policy (App. C.2): `a = argmax_{a_i} Q_1(s, a_i)` over `num_samples` candidates.
 
-    The candidates ``a_i`` are drawn from ``sampler`` at the current state and, when a
-    ``perturbation`` actor is given, perturbed by it; ``Q_1`` is critic 0 of the ensemble
-    (robomimic ``BCQ._get_best_value``). Writes ``action_key`` (and, for a recurrent
-    :class:`PolicySampler`, the actor's next state: wrap the policy in
-    :class:`~manipagents.modules.RNNHorizonPolicy` to roll a BC-RNN out this way); runs
+    The candidates `a_i` are drawn from `sampler` at the current state and, when a
+    `perturbation` actor is given, perturbed by it; `Q_1` is critic 0 of the ensemble
+    (robomimic `BCQ._get_best_value`). Writes `action_key` (and, for a recurrent
+    `PolicySampler`, the actor's next state: wrap the policy in
+    [`RNNHorizonPolicy`][manipagents.modules.RNNHorizonPolicy] to roll a BC-RNN out this way); runs
     without gradients.
 
     Args:
-        sampler: proposes candidates (:class:`~manipagents.modules.vae.VAE`, :class:`PolicySampler`).
-        critic: the :class:`QEnsemble`.
-        perturbation: optional :class:`PerturbationActor`.
+        sampler: proposes candidates ([`VAE`][manipagents.modules.vae.VAE], `PolicySampler`).
+        critic: the `QEnsemble`.
+        perturbation: optional `PerturbationActor`.
         num_samples: candidates per state (100, Table 10).
         action_key: where the action is written.
 

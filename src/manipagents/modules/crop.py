@@ -1,7 +1,7 @@
 """Pixel-shift randomisation: random crops in training, centre crops in evaluation.
 
 robomimic App. E.3 ("Additional Details for Pixel Shift Randomization"): every image
-of size ``(H, W)`` is cropped to ``(h, w)`` with ``H - h`` and ``W - w`` small —
+of size `(H, W)` is cropped to `(h, w)` with `H - h` and `W - w` small —
 84 → 76, 120 → 108, 240 → 216. The crop position is drawn independently for every
 image (every sample and every time step of a window); evaluation uses the centre crop.
 """
@@ -35,7 +35,7 @@ def _check_fits(images: torch.Tensor, h: int, w: int) -> None:
 
 
 def center_crop(images: torch.Tensor, size: int | Sequence[int]) -> torch.Tensor:
-    """Centre crop of ``[..., H, W, C]`` images to ``[..., h, w, C]`` (offset ``(H-h)//2``)."""
+    """Centre crop of `[..., H, W, C]` images to `[..., h, w, C]` (offset `(H-h)//2`)."""
     h, w = _pair(size)
     _check_fits(images, h, w)
     top = (images.shape[-3] - h) // 2
@@ -48,10 +48,10 @@ def random_crop(
     size: int | Sequence[int],
     generator: torch.Generator | None = None,
 ) -> torch.Tensor:
-    """Independent uniform random crop of every ``[H, W, C]`` image in ``[..., H, W, C]``.
+    """Independent uniform random crop of every `[H, W, C]` image in `[..., H, W, C]`.
 
     Each image over all leading dimensions gets its own top-left corner, drawn
-    uniformly from ``{0..H-h} x {0..W-w}``; the crop is one gather.
+    uniformly from `{0..H-h} x {0..W-w}`; the crop is one gather.
     """
     h, w = _pair(size)
     _check_fits(images, h, w)
@@ -69,21 +69,21 @@ def random_crop(
 
 
 def crop_images(images: torch.Tensor, size: int | Sequence[int], *, random: bool) -> torch.Tensor:
-    """Random crop when ``random`` (training), centre crop otherwise (evaluation)."""
+    """Random crop when `random` (training), centre crop otherwise (evaluation)."""
     return random_crop(images, size) if random else center_crop(images, size)
 
 
 class CropRandomizer(ObservationTransform):
-    """Crops HWC image entries of a TensorDict: random crops in ``train()``, centre in ``eval()``.
+    """Crops HWC image entries of a TensorDict: random crops in `train()`, centre in `eval()`.
 
-    Works on any batch shape (a ``[B, T]`` window of a replay buffer gets an
+    Works on any batch shape (a `[B, T]` window of a replay buffer gets an
     independent crop per sample and per time step), as a replay-buffer transform
-    (``TensorDictReplayBuffer(transform=CropRandomizer(...))``) and as an environment
+    (`TensorDictReplayBuffer(transform=CropRandomizer(...))`) and as an environment
     transform (the observation spec shrinks to the crop size).
 
     Args:
-        in_keys: image entries, each ``[..., H, W, C]`` (uint8 or float).
-        size: crop size ``h`` (square) or ``(h, w)``; 76 for 84x84 images.
+        in_keys: image entries, each `[..., H, W, C]` (uint8 or float).
+        size: crop size `h` (square) or `(h, w)`; 76 for 84x84 images.
         out_keys: where to write the crops (default: in place).
 
     Examples:

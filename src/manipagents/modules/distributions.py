@@ -1,13 +1,13 @@
 """Gaussian mixture action distribution (robomimic App. D.1 and J).
 
-``p(a) = sum_k pi_k N(a; mu_k, diag(sigma_k^2))`` with ``pi = softmax(logits)``:
-``MixtureSameFamily(Categorical(logits), Independent(Normal(mu, sigma), 1))``. Its
+`p(a) = sum_k pi_k N(a; mu_k, diag(sigma_k^2))` with `pi = softmax(logits)`:
+`MixtureSameFamily(Categorical(logits), Independent(Normal(mu, sigma), 1))`. Its
 log-density is evaluated in closed form as one fused expression,
 
-``log p(a) = logsumexp_k [ log pi_k - sum_d ( (a_d - mu_kd)^2 / (2 sigma_kd^2) + log sigma_kd ) ] - D/2 log(2 pi)``.
+`log p(a) = logsumexp_k [ log pi_k - sum_d ( (a_d - mu_kd)^2 / (2 sigma_kd^2) + log sigma_kd ) ] - D/2 log(2 pi)`.
 
-The unimodal Gaussian policy uses TorchRL's :class:`~torchrl.modules.IndependentNormal`
-(``Independent(Normal(loc, scale), 1)`` with ``deterministic_sample = loc``).
+The unimodal Gaussian policy uses TorchRL's `IndependentNormal`
+(`Independent(Normal(loc, scale), 1)` with `deterministic_sample = loc`).
 """
 
 from __future__ import annotations
@@ -23,16 +23,16 @@ _HALF_LOG_2PI = 0.5 * math.log(2.0 * math.pi)
 
 
 class GMM(D.MixtureSameFamily):
-    """Mixture of ``K`` diagonal Gaussians over ``D``-dim actions.
+    """Mixture of `K` diagonal Gaussians over `D`-dim actions.
 
     Args:
-        loc: mode means ``[..., K, D]``.
-        scale: mode standard deviations ``[..., K, D]`` (positive).
-        logits: unnormalised mixture logits ``[..., K]``.
+        loc: mode means `[..., K, D]`.
+        scale: mode standard deviations `[..., K, D]` (positive).
+        logits: unnormalised mixture logits `[..., K]`.
 
-    ``deterministic_sample`` is the mean of the most likely mode, which is what
-    ``ProbabilisticActor`` returns under ``InteractionType.DETERMINISTIC``;
-    ``sample()`` draws a mode from the mixture, then an action from that mode.
+    `deterministic_sample` is the mean of the most likely mode, which is what
+    `ProbabilisticActor` returns under `InteractionType.DETERMINISTIC`;
+    `sample()` draws a mode from the mixture, then an action from that mode.
 
     Examples:
         >>> import torch
@@ -59,7 +59,7 @@ class GMM(D.MixtureSameFamily):
 
     @property
     def log_weights(self) -> torch.Tensor:
-        """``log pi_k``: normalised mixture log-weights ``[..., K]``."""
+        """`log pi_k`: normalised mixture log-weights `[..., K]`."""
         return self.mixture_distribution.logits
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:

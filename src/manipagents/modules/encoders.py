@@ -3,11 +3,11 @@
 Low-dimensional entries are flattened and concatenated in a fixed, recorded order;
 every image entry goes through its own visual core:
 
-* ``"resnet18"`` — the convolutional trunk of torchvision's ResNet-18 (randomly
-  initialised, nothing downloaded), a :class:`~manipagents.modules.SpatialSoftmax`
-  (32 or 64 keypoints) and a linear layer to ``image_feature_dim`` (64), as in
+* `"resnet18"` — the convolutional trunk of torchvision's ResNet-18 (randomly
+  initialised, nothing downloaded), a [`SpatialSoftmax`][manipagents.modules.SpatialSoftmax]
+  (32 or 64 keypoints) and a linear layer to `image_feature_dim` (64), as in
   robomimic App. D.1 and Tables 7 and 9;
-* ``"shallow_conv"`` — the two-layer network of Zhu et al. 2018, App. A: 16 filters
+* `"shallow_conv"` — the two-layer network of Zhu et al. 2018, App. A: 16 filters
   8x8 stride 4, 32 filters 4x4 stride 2, then a fully connected layer, with tanh
   nonlinearities.
 """
@@ -32,7 +32,7 @@ IMAGE_POOLS = ("spatial_softmax", "flatten")
 
 
 class ResNet18Conv(nn.Sequential):
-    """ResNet-18 without its pooling and classification layers: ``[N, C, H, W]`` → ``[N, 512, ⌈H/32⌉, ⌈W/32⌉]``."""
+    """ResNet-18 without its pooling and classification layers: `[N, C, H, W]` → `[N, 512, ⌈H/32⌉, ⌈W/32⌉]`."""
 
     out_channels = 512
 
@@ -58,12 +58,12 @@ class ShallowConv(nn.Sequential):
 
 
 class VisualCore(nn.Module):
-    """One image ``[N, C, H, W]`` (float in [0, 1]) → ``[N, feature_dim]``.
+    """One image `[N, C, H, W]` (float in [0, 1]) → `[N, feature_dim]`.
 
-    ``core="resnet18"``: ResNet-18 trunk → SpatialSoftmax(``num_keypoints``) → flatten
-    (``2K`` values) → Linear(``feature_dim``). ``core="shallow_conv"``: Zhu et al.'s two
-    convolutions → flatten → Linear(``feature_dim``) → tanh. ``pool`` overrides the
-    core's own pooling: ``"spatial_softmax"`` (keypoints → Linear) or ``"flatten"``
+    `core="resnet18"`: ResNet-18 trunk → SpatialSoftmax(`num_keypoints`) → flatten
+    (`2K` values) → Linear(`feature_dim`). `core="shallow_conv"`: Zhu et al.'s two
+    convolutions → flatten → Linear(`feature_dim`) → tanh. `pool` overrides the
+    core's own pooling: `"spatial_softmax"` (keypoints → Linear) or `"flatten"`
     (flatten → Linear → tanh).
     """
 
@@ -119,24 +119,24 @@ class ObservationEncoder(nn.Module):
     """Encodes an observation dict into one flat vector (robomimic App. D.1).
 
     Entries whose shape has 3 dimensions are images, stored HWC (uint8 or float in
-    [0, 1]); every other entry is low-dimensional. :attr:`in_keys` is fixed at
+    [0, 1]); every other entry is low-dimensional. `in_keys` is fixed at
     construction: the low-dim keys sorted, then the image keys sorted; the output is
     the low-dim values flattened and concatenated in that order, followed by one
-    ``image_feature_dim`` vector per image. Images are converted to float in [0, 1]
-    on whatever device they arrive on, then cropped to ``crop_size`` (random crop per
-    image in training, centre crop in ``eval()``) when ``crop_size`` is given. All
+    `image_feature_dim` vector per image. Images are converted to float in [0, 1]
+    on whatever device they arrive on, then cropped to `crop_size` (random crop per
+    image in training, centre crop in `eval()`) when `crop_size` is given. All
     inputs are cast to float32.
 
     Args:
         obs_shapes: shape of one observation per key (without batch dimensions).
-        image_core: ``"resnet18"`` (ResNet-18 + SpatialSoftmax + linear) or
-            ``"shallow_conv"`` (Zhu et al. App. A).
+        image_core: `"resnet18"` (ResNet-18 + SpatialSoftmax + linear) or
+            `"shallow_conv"` (Zhu et al. App. A).
         image_feature_dim: output size of each visual core (64).
         num_keypoints: SpatialSoftmax keypoints (32; 64 in Tables 7 and 9).
         learnable_temperature: learn the SpatialSoftmax temperature.
-        crop_size: crop images to this size (76 for 84x84 images); ``None`` to feed
+        crop_size: crop images to this size (76 for 84x84 images); `None` to feed
             them whole.
-        image_pool: ``"spatial_softmax"`` or ``"flatten"`` instead of the core's own
+        image_pool: `"spatial_softmax"` or `"flatten"` instead of the core's own
             (ResNet-18: spatial softmax; shallow convolutions: flatten).
 
     Examples:
@@ -216,7 +216,7 @@ class ObservationEncoder(nn.Module):
 
 
 def encode_observation(encoder: ObservationEncoder, observation: TensorDictBase) -> torch.Tensor:
-    """``phi(s)``: ``encoder`` applied to its entries read from ``observation`` (a TensorDict).
+    """`phi(s)`: `encoder` applied to its entries read from `observation` (a TensorDict).
 
     Raises a `KeyError` naming the missing entry and the encoder's keys.
 

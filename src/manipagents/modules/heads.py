@@ -1,24 +1,29 @@
 """Action heads: features → actions or action-distribution parameters (robomimic App. D.1, J).
 
 Each head is an MLP (ReLU hidden layers, robomimic App. D.1) whose last linear layer
-produces raw outputs, followed by the head's parametrisation:
+produces raw outputs, followed by the head's parametrisation (robomimic 0.3.0's
+`policy_nets`):
 
-* :class:`DeterministicHead` — ``a = tanh(raw)``;
-* :class:`GaussianHead` — ``mu = tanh(raw_mu)``, ``sigma = softplus(raw_sigma) + min_std``;
-* :class:`GMMHead` — ``K`` modes with ``mu_k = tanh(raw_mu_k)``,
-  ``sigma_k = softplus(raw_sigma_k) + min_std`` and mixture logits.
+* [`DeterministicHead`][manipagents.modules.DeterministicHead] — `a = tanh(raw)`;
+* [`GaussianHead`][manipagents.modules.GaussianHead] — `mu = tanh(clamp(raw_mu, -9, 9))`,
+  `sigma = clamp(softplus(raw_sigma) * init_std / softplus(0), min_std, max_std)`
+  (`GaussianActorNetwork`);
+* [`GMMHead`][manipagents.modules.GMMHead] — `K` modes with `mu_k = tanh(raw_mu_k)`,
+  `sigma_k = softplus(raw_sigma_k) + min_std` and mixture logits (`GMMActorNetwork`).
 
-Low-noise evaluation (robomimic App. J): in ``eval()`` mode a stochastic head with
-``low_noise_eval=True`` replaces every standard deviation by ``1e-4``, so that
+Low-noise evaluation (robomimic App. J): in `eval()` mode a stochastic head with
+`low_noise_eval=True` replaces every standard deviation by `1e-4`, so that
 sampling picks a mode and returns (almost exactly) its mean. Losses must score data
 under the *trained* distribution, so they run the actor inside
-:func:`set_low_noise_eval` ``(actor, False)``.
+[`set_low_noise_eval`][manipagents.modules.set_low_noise_eval]`(actor, False)`.
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
+from typing import Literal
 
 import torch
 from torch import nn
@@ -28,16 +33,17 @@ from torchrl.modules import MLP
 __all__ = ["DeterministicHead", "GaussianHead", "GMMHead", "LOW_NOISE_STD", "make_mlp", "set_low_noise_eval"]
 
 LOW_NOISE_STD = 1e-4
+STD_ACTIVATIONS = ("softplus", "exp", None)
 
 
 class ReLU(nn.ReLU):
-    """``max(x, 0)``, overwriting ``x`` (its linear layer's fresh output) where that is free.
+    """`max(x, 0)`, overwriting `x` (its linear layer's fresh output) where that is free.
 
     In place, the ReLU saves an allocation per layer: on CPU about 0.3 ms per 1000x400
     activation, a quarter of a critic's forward on BCQ's 10-sample target. It runs in
-    place when no gradient flows through ``x`` (targets, rollouts) or when ``x`` is a
-    graph tensor of its own; on a view (what a linear layer returns for ``[B, K, D]``
-    inputs) autograd would re-base the view and copy through ``as_strided`` in the
+    place when no gradient flows through `x` (targets, rollouts) or when `x` is a
+    graph tensor of its own; on a view (what a linear layer returns for `[B, K, D]`
+    inputs) autograd would re-base the view and copy through `as_strided` in the
     backward (CQL's critics on 1024 x 31 actions took 1.25x as long), so there it
     allocates.
     """
@@ -65,7 +71,7 @@ def make_mlp(in_features: int, out_features: int, hidden_dims: Sequence[int]) ->
 
 
 class DeterministicHead(nn.Module):
-    """``features → tanh(MLP(features))``, an action in ``[-1, 1]^action_dim``."""
+    """`features → tanh(MLP(features))`, an action in `[-1, 1]^action_dim`."""
 
     out_keys = ("action",)
 
@@ -114,7 +120,7 @@ class GaussianHead(_StochasticHead):
         >>> head = GaussianHead(4, 2)
         >>> with torch.no_grad():
         ...     _ = head.mlp[-1].weight.zero_(), head.mlp[-1].bias.zero_()
-        >>> head(torch.randn(3, 4))[1]  # init_std where the raw scale is 0
+        >>> head(torch.randn(3, 4))[1].detach()  # init_std where the raw scale is 0
         tensor([[0.1000, 0.1000],
                 [0.1000, 0.1000],
                 [0.1000, 0.1000]])
@@ -141,7 +147,7 @@ class GaussianHead(_StochasticHead):
         if std_activation not in STD_ACTIVATIONS:
             raise ValueError(f"std_activation must be one of {list(STD_ACTIVATIONS)}, got {std_activation!r}")
         if not 0 <= min_std < max_std:
-            raise ValueError(f"the scale limits must satisfy 0 <= min_std < max_std, got min_std={min_std}, max_std={max_std}")
+            raise ValueError(f"scale limits must satisfy 0 <= min_std < max_std, got min_std={min_std}, max_std={max_std}")
         if init_std <= 0:
             raise ValueError(f"init_std must be positive, got {init_std}")
         self.action_dim = action_dim
@@ -173,7 +179,12 @@ class GaussianHead(_StochasticHead):
 
 
 class GMMHead(_StochasticHead):
-    """``features → (loc [..., K, D], scale [..., K, D], logits [..., K])`` of a Gaussian mixture."""
+    """`features → (loc [..., K, D], scale [..., K, D], logits [..., K])` of a Gaussian mixture.
+
+    `loc_k = tanh(raw_loc_k)`, `scale_k = softplus(raw_scale_k) + min_std` (robomimic
+    `GMMActorNetwork`, `min_std` 1e-4) and the mixture logits as they come; in `eval()`
+    with `low_noise_eval` every scale is `LOW_NOISE_STD` (App. J).
+    """
 
     out_keys = ("loc", "scale", "logits")
 
@@ -187,11 +198,14 @@ class GMMHead(_StochasticHead):
         min_std: float = 1e-4,
         low_noise_eval: bool = True,
     ) -> None:
-        super().__init__(min_std, low_noise_eval)
+        super().__init__(low_noise_eval)
         if num_modes < 1:
             raise ValueError(f"num_modes must be at least 1, got {num_modes}")
+        if min_std < 0:
+            raise ValueError(f"min_std must be non-negative, got {min_std}")
         self.action_dim = action_dim
         self.num_modes = num_modes
+        self.min_std = min_std
         self.mlp = make_mlp(in_features, num_modes * (2 * action_dim + 1), hidden_dims)
 
     def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -199,12 +213,14 @@ class GMMHead(_StochasticHead):
         raw_loc, raw_scale, logits = self.mlp(features).split((k * d, k * d, k), dim=-1)
         lead = features.shape[:-1]
         loc = torch.tanh(raw_loc).reshape(*lead, k, d)
-        return loc, self._scale(raw_scale).reshape(*lead, k, d), logits
+        if self.low_noise:
+            return loc, torch.full_like(loc, LOW_NOISE_STD), logits
+        return loc, (F.softplus(raw_scale) + self.min_std).reshape(*lead, k, d), logits
 
 
 @contextmanager
 def set_low_noise_eval(module: nn.Module, enabled: bool) -> Iterator[None]:
-    """Temporarily switch low-noise evaluation on or off for every stochastic head in ``module``."""
+    """Temporarily switch low-noise evaluation on or off for every stochastic head in `module`."""
     heads = [m for m in module.modules() if isinstance(m, _StochasticHead)]
     previous = [head.low_noise_eval for head in heads]
     for head in heads:

@@ -1,21 +1,21 @@
 """Subgoal planners and hierarchical rollout policies for HBC and IRIS (robomimic App. C.1, C.4).
 
-* :class:`SubgoalPlanner` — the high-level policy ``pi^H(s_{t+H} | s_t)``: a conditional
-  :class:`~manipagents.modules.vae.VAE` over the low-dimensional observation entries of
+* `SubgoalPlanner` — the high-level policy `pi^H(s_{t+H} | s_t)`: a conditional
+  [`VAE`][manipagents.modules.vae.VAE] over the low-dimensional observation entries of
   the subgoal, conditioned on the current observation. Its reconstruction loss is
   robomimic's: the mean squared error of each subgoal entry, averaged across entries.
-* :class:`BCQStateValue` — ``V(s) = max_i Q_1(s, a_i)`` over actions ``a_i`` drawn from a
-  BCQ action sampler at ``s`` (perturbed when there is a perturbation actor), the
-  state value robomimic's IRIS scores subgoals with (``BCQ.get_state_value``).
-* :class:`ValueGuidedPlanner` — IRIS's high level: ``N`` subgoals from the planner, keep
+* `BCQStateValue` — `V(s) = max_i Q_1(s, a_i)` over actions `a_i` drawn from a
+  BCQ action sampler at `s` (perturbed when there is a perturbation actor), the
+  state value robomimic's IRIS scores subgoals with (`BCQ.get_state_value`).
+* `ValueGuidedPlanner` — IRIS's high level: `N` subgoals from the planner, keep
   the one of highest value.
-* :class:`HierarchicalPolicy` — the rollout policy: every ``H`` steps it asks its planner
+* `HierarchicalPolicy` — the rollout policy: every `H` steps it asks its planner
   for a new subgoal and resets the goal-conditioned actor's recurrent state, then runs
-  the actor towards that subgoal for ``H`` steps.
+  the actor towards that subgoal for `H` steps.
 
-Subgoals travel as flat vectors ``[*B, subgoal_dim]`` (the subgoal entries concatenated
-in sorted key order, :meth:`SubgoalPlanner.flatten`); :meth:`SubgoalPlanner.unflatten`
-turns them back into observation entries, which the actor reads under ``("goal", ...)``
+Subgoals travel as flat vectors `[*B, subgoal_dim]` (the subgoal entries concatenated
+in sorted key order, `SubgoalPlanner.flatten`); `SubgoalPlanner.unflatten`
+turns them back into observation entries, which the actor reads under `("goal", ...)`
 and the value reads as observations.
 """
 
@@ -41,29 +41,29 @@ __all__ = ["BCQStateValue", "HierarchicalPolicy", "SubgoalPlanner", "SubgoalProp
 
 
 class SubgoalPlanner(nn.Module):
-    """HBC's subgoal cVAE ``p(s_{t+H} | s_t)`` (robomimic App. C.1, Table 12).
+    """HBC's subgoal cVAE `p(s_{t+H} | s_t)` (robomimic App. C.1, Table 12).
 
-    The VAE reconstructs ``x = flatten(s_{t+H})``, the subgoal's low-dimensional
+    The VAE reconstructs `x = flatten(s_{t+H})`, the subgoal's low-dimensional
     observation entries (robomimic uses the same keys as the observation), from the
-    encoder ``q(z | x, s_t)`` and decodes ``x_hat = MLP([z, phi(s_t)])``, not squashed.
+    encoder `q(z | x, s_t)` and decodes `x_hat = MLP([z, phi(s_t)])`, not squashed.
     Per sample:
 
-    * ``reconstruction_loss = (1 / K) sum_k mean_j (x_hat_kj - x_kj)^2`` over the ``K``
-      subgoal entries (robomimic ``VAE.reconstruction_loss``: the error of each entry is
+    * `reconstruction_loss = (1 / K) sum_k mean_j (x_hat_kj - x_kj)^2` over the `K`
+      subgoal entries (robomimic `VAE.reconstruction_loss`: the error of each entry is
       averaged over its dimensions, then across entries);
-    * ``kl_loss = KL(q(z | x, s_t) || p(z | s_t))`` (one-sample estimate with the GMM prior).
+    * `kl_loss = KL(q(z | x, s_t) || p(z | s_t))` (one-sample estimate with the GMM prior).
 
     Args:
         subgoal_shapes: the subgoal's observation entries (1-d shapes), e.g.
-            ``{("observation", "object"): (10,), ...}``.
+            `{("observation", "object"): (10,), ...}`.
         condition_shapes: the observation entries the planner is conditioned on.
         latent_dim: latent size (16).
         hidden_dims: encoder, decoder and prior hidden sizes ((1024, 1024)).
-        prior: ``"gmm"`` (learned, observation-conditioned, Table 12) or ``"normal"``.
+        prior: `"gmm"` (learned, observation-conditioned, Table 12) or `"normal"`.
         num_modes: GMM modes (10).
         learn_mode_weights: learn the GMM weights (robomimic: yes).
         latent_clip: clip prior latents when sampling (robomimic: off).
-        **encoder_kwargs: options of :class:`~manipagents.modules.ObservationEncoder`.
+        **encoder_kwargs: options of [`ObservationEncoder`][manipagents.modules.ObservationEncoder].
 
     Examples:
         >>> import torch
@@ -123,7 +123,7 @@ class SubgoalPlanner(nn.Module):
         self.in_keys: list[NestedKey] = list(self.vae.in_keys)
 
     def flatten(self, subgoal: TensorDictBase) -> torch.Tensor:
-        """The subgoal entries of ``subgoal`` concatenated in :attr:`subgoal_keys` order, ``[*B, subgoal_dim]``."""
+        """The subgoal entries of `subgoal` concatenated in `subgoal_keys` order, `[*B, subgoal_dim]`."""
         values = []
         for key in self.subgoal_keys:
             value = subgoal.get(key, None)
@@ -136,14 +136,14 @@ class SubgoalPlanner(nn.Module):
         return torch.cat(values, dim=-1)
 
     def unflatten(self, subgoal: torch.Tensor) -> TensorDict:
-        """Inverse of :meth:`flatten`: a TensorDict of batch ``subgoal.shape[:-1]`` holding the subgoal entries."""
+        """Inverse of `flatten`: a TensorDict of batch `subgoal.shape[:-1]` holding the subgoal entries."""
         if subgoal.shape[-1] != self.subgoal_dim:
             raise ValueError(f"flat subgoals have {self.subgoal_dim} values, got a tensor of shape {tuple(subgoal.shape)}")
         parts = subgoal.split(self.subgoal_sizes, dim=-1)
         return TensorDict(dict(zip(self.subgoal_keys, parts)), batch_size=subgoal.shape[:-1])
 
     def loss_terms(self, subgoal: TensorDictBase, condition: TensorDictBase) -> TensorDict:
-        """Per-sample ``reconstruction_loss``, ``kl_loss`` and ``encoder_variance`` (see the class docstring)."""
+        """Per-sample `reconstruction_loss`, `kl_loss` and `encoder_variance` (see the class docstring)."""
         target = self.flatten(subgoal)
         mean, logvar = self.vae.encode(target, condition)
         z = self.vae.reparameterize(mean, logvar)
@@ -159,40 +159,40 @@ class SubgoalPlanner(nn.Module):
         )
 
     def sample(self, condition: TensorDictBase, n: int) -> torch.Tensor:
-        """``n`` flat subgoals per observation decoded from prior latents, ``[*B, n, subgoal_dim]``."""
+        """`n` flat subgoals per observation decoded from prior latents, `[*B, n, subgoal_dim]`."""
         return self.vae.sample(condition, n)
 
     @torch.no_grad()
     def propose(self, condition: TensorDictBase) -> torch.Tensor:
-        """HBC's subgoal: one decoded prior sample per observation, ``[*B, subgoal_dim]``."""
+        """HBC's subgoal: one decoded prior sample per observation, `[*B, subgoal_dim]`."""
         return self.sample(condition, 1).squeeze(-2)
 
 
 class SubgoalProposer(Protocol):
-    """What :class:`HierarchicalPolicy` asks for a subgoal: a :class:`SubgoalPlanner` or a :class:`ValueGuidedPlanner`."""
+    """What `HierarchicalPolicy` asks for a subgoal: a `SubgoalPlanner` or a `ValueGuidedPlanner`."""
 
     in_keys: list[NestedKey]
     subgoal_dim: int
 
     def propose(self, condition: TensorDictBase) -> torch.Tensor:
-        """One flat subgoal ``[*B, subgoal_dim]`` per observation of ``condition`` (batch ``[*B]``)."""
+        """One flat subgoal `[*B, subgoal_dim]` per observation of `condition` (batch `[*B]`)."""
 
     def unflatten(self, subgoal: torch.Tensor) -> TensorDict:
         """Flat subgoals → observation entries."""
 
 
 class BCQStateValue(nn.Module):
-    """``V(s) = max_{i <= M} Q_1(s, a_i)``, ``a_i`` drawn from the action sampler at ``s`` (robomimic ``BCQ.get_state_value``).
+    """`V(s) = max_{i <= M} Q_1(s, a_i)`, `a_i` drawn from the action sampler at `s` (robomimic `BCQ.get_state_value`).
 
-    When a perturbation actor is given the candidates are ``xi(s, a_i)``; ``Q_1`` is
+    When a perturbation actor is given the candidates are `xi(s, a_i)`; `Q_1` is
     critic 0 of the ensemble (the online critic, not the target). Runs without
-    gradients; put the networks in ``eval()`` first, as robomimic does.
+    gradients; put the networks in `eval()` first, as robomimic does.
 
     Args:
-        sampler: the BCQ action sampler (VAE or :class:`~manipagents.modules.critics.PolicySampler`).
+        sampler: the BCQ action sampler (VAE or [`PolicySampler`][manipagents.modules.critics.PolicySampler]).
         critic: the BCQ critic ensemble.
         perturbation: the BCQ perturbation actor, if any.
-        num_action_samples: ``M`` (100 at rollout time, Table 10).
+        num_action_samples: `M` (100 at rollout time, Table 10).
 
     Examples:
         >>> import torch
@@ -234,17 +234,17 @@ class BCQStateValue(nn.Module):
 
 
 class ValueGuidedPlanner(nn.Module):
-    """IRIS's high-level policy (robomimic App. C.4): ``sg* = argmax_{sg_j} V(sg_j)`` over ``N`` planner samples.
+    """IRIS's high-level policy (robomimic App. C.4): `sg* = argmax_{sg_j} V(sg_j)` over `N` planner samples.
 
-    The ``N = num_subgoals`` subgoals are drawn from ``planner`` at the current
-    observation and scored by ``value`` evaluated *at the subgoal*: the flat subgoals are
+    The `N = num_subgoals` subgoals are drawn from `planner` at the current
+    observation and scored by `value` evaluated *at the subgoal*: the flat subgoals are
     turned back into observation entries, which the value reads as its observation.
 
     Args:
-        planner: the :class:`SubgoalPlanner`.
-        value: a module mapping observation entries (batch ``[*B, N]``) to ``[*B, N, 1]``
-            values, e.g. :class:`BCQStateValue`; it may read subgoal entries only.
-        num_subgoals: ``N`` (100).
+        planner: the `SubgoalPlanner`.
+        value: a module mapping observation entries (batch `[*B, N]`) to `[*B, N, 1]`
+            values, e.g. `BCQStateValue`; it may read subgoal entries only.
+        num_subgoals: `N` (100).
 
     Examples:
         >>> import torch
@@ -280,7 +280,7 @@ class ValueGuidedPlanner(nn.Module):
 
     @torch.no_grad()
     def propose(self, condition: TensorDictBase) -> torch.Tensor:
-        """The highest-value of ``num_subgoals`` planner samples per observation, ``[*B, subgoal_dim]``."""
+        """The highest-value of `num_subgoals` planner samples per observation, `[*B, subgoal_dim]`."""
         candidates = self.planner.sample(condition, self.num_subgoals)  # [*B, N, D]
         values = self.value(self.planner.unflatten(candidates))  # [*B, N, 1]
         best = values.argmax(dim=-2, keepdim=True).expand(*candidates.shape[:-2], 1, candidates.shape[-1])
@@ -290,21 +290,21 @@ class ValueGuidedPlanner(nn.Module):
 class HierarchicalPolicy(TensorDictModuleBase):
     """HBC / IRIS rollout policy (robomimic App. C.1, C.4).
 
-    At an episode start and every ``subgoal_horizon`` steps after it, the planner
+    At an episode start and every `subgoal_horizon` steps after it, the planner
     proposes a subgoal from the current observation and the actor's recurrent state is
-    reset; in between, the actor ``pi^L(s_t, sg)`` runs with the stored subgoal. Each
-    environment of a batch keeps its own step counter (``counter_key``) and subgoal
-    (``subgoal_key``, flat), carried from step to step through ``("next", ...)`` like the
-    actor's recurrent state, so the environment needs :meth:`make_tensordict_primer`
-    and ``InitTracker()``. Only the environments due for a new subgoal are planned for.
-    The actor reads the subgoal under ``("goal", *key)``; the data's own ``is_init`` is
+    reset; in between, the actor `pi^L(s_t, sg)` runs with the stored subgoal. Each
+    environment of a batch keeps its own step counter (`counter_key`) and subgoal
+    (`subgoal_key`, flat), carried from step to step through `("next", ...)` like the
+    actor's recurrent state, so the environment needs `make_tensordict_primer`
+    and `InitTracker()`. Only the environments due for a new subgoal are planned for.
+    The actor reads the subgoal under `("goal", *key)`; the data's own `is_init` is
     left untouched.
 
     Args:
         actor: the goal-conditioned (recurrent) actor of
-            :func:`~manipagents.modules.make_actor` (it provides ``make_tensordict_primer``).
-        planner: a :class:`SubgoalPlanner` (HBC) or :class:`ValueGuidedPlanner` (IRIS).
-        subgoal_horizon: ``H``, steps between two subgoals (10).
+            [`make_actor`][manipagents.modules.make_actor] (it provides `make_tensordict_primer`).
+        planner: a `SubgoalPlanner` (HBC) or `ValueGuidedPlanner` (IRIS).
+        subgoal_horizon: `H`, steps between two subgoals (10).
         counter_key: the step-counter entry.
         subgoal_key: the current-subgoal entry.
 
@@ -388,7 +388,7 @@ class HierarchicalPolicy(TensorDictModuleBase):
         return tensordict
 
     def _refresh(self, tensordict: TensorDictBase, subgoal: torch.Tensor, refresh: torch.Tensor) -> torch.Tensor:
-        """``subgoal`` with new proposals where ``refresh`` is set (planning only for those environments)."""
+        """`subgoal` with new proposals where `refresh` is set (planning only for those environments)."""
         flat_refresh = refresh.reshape(-1)
         if not bool(flat_refresh.any()):
             return subgoal

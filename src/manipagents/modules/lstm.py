@@ -1,25 +1,25 @@
-"""An ``nn.LSTM`` whose CPU training passes run a layer kernel with a hand-written backward.
+"""An `nn.LSTM` whose CPU training passes run a layer kernel with a hand-written backward.
 
 PyTorch's CPU LSTM is differentiated op by op: every step's gate chunks are
 concatenated back in the backward, each step's weight gradient is its own small matrix
-product and the per-step intermediates are separate allocations. :class:`LSTM` computes
-the same equations (PyTorch's gate order ``i, f, g, o``),
+product and the per-step intermediates are separate allocations. `LSTM` computes
+the same equations (PyTorch's gate order `i, f, g, o`),
 
-.. math::
-
-    [i, f, g, o] = [\\sigma, \\sigma, \\tanh, \\sigma](W_{ih} x_t + b_{ih} + W_{hh} h_{t-1} + b_{hh}),\\quad
-    c_t = f \\odot c_{t-1} + i \\odot g,\\quad h_t = o \\odot \\tanh(c_t),
+$$
+[i, f, g, o] = [\\sigma, \\sigma, \\tanh, \\sigma](W_{ih} x_t + b_{ih} + W_{hh} h_{t-1} + b_{hh}),\\quad
+c_t = f \\odot c_{t-1} + i \\odot g,\\quad h_t = o \\odot \\tanh(c_t),
+$$
 
 one layer at a time, with the input projection of all steps in one matrix product, the
 activations written in place into one gate buffer, and a backward that writes every
 step's gate gradients into one buffer and forms the weight gradients with one product
 over all steps. For robomimic's 2x400 LSTM on windows of 10 x 100 a forward+backward
 takes about 7% less time than PyTorch's native CPU kernels (and about 15% less than
-oneDNN's). Outputs and gradients agree with ``nn.LSTM`` to float rounding.
+oneDNN's). Outputs and gradients agree with `nn.LSTM` to float rounding.
 
 Any other case — no gradient recorded, a GPU, half precision or autocast, dropout between
-layers in training, projections, bidirectional or packed inputs — runs ``nn.LSTM``'s own
-forward. Parameters and state-dict keys are those of ``nn.LSTM``.
+layers in training, projections, bidirectional or packed inputs — runs `nn.LSTM`'s own
+forward. Parameters and state-dict keys are those of `nn.LSTM`.
 """
 
 from __future__ import annotations
@@ -32,7 +32,7 @@ __all__ = ["LSTM"]
 
 
 class _LSTMLayer(torch.autograd.Function):
-    """One layer over ``x [T, B, I]`` from ``(h0, c0) [B, H]``; returns ``(h_1..h_T [T, B, H], h_T, c_T)``."""
+    """One layer over `x [T, B, I]` from `(h0, c0) [B, H]`; returns `(h_1..h_T [T, B, H], h_T, c_T)`."""
 
     @staticmethod
     def forward(ctx: FunctionCtx, x, h0, c0, w_ih, w_hh, b_ih, b_hh):  # type: ignore[override]
@@ -85,7 +85,7 @@ class _LSTMLayer(torch.autograd.Function):
 
 
 class LSTM(nn.LSTM):
-    """``nn.LSTM`` with the layer kernel above for CPU training passes (float32 or float64).
+    """`nn.LSTM` with the layer kernel above for CPU training passes (float32 or float64).
 
     Examples:
         >>> import torch

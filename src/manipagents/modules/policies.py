@@ -3,10 +3,10 @@
 robomimic App. D.1: observations are encoded into one flat vector, passed through an
 RNN for BC-RNN (2-layer LSTM), then through an MLP that outputs an action (tanh) or the
 parameters of an action distribution (Gaussian, GMM). Goal-conditioned actors (HBC,
-IRIS) also encode the goal observation ``("goal", *observation_key)`` and concatenate it.
+IRIS) also encode the goal observation `("goal", *observation_key)` and concatenate it.
 
 At test time the RNN policy is unrolled one step at a time and its hidden state is
-refreshed every ``T`` steps (App. C.1): :class:`RNNHorizonPolicy`.
+refreshed every `T` steps (App. C.1): `RNNHorizonPolicy`.
 """
 
 from __future__ import annotations
@@ -47,7 +47,7 @@ def _recurrent_cores(module: nn.Module) -> list[nn.Module]:
 
 
 def is_recurrent(module: nn.Module) -> bool:
-    """Whether ``module`` contains a recurrent core (ours, or TorchRL's ``LSTMModule`` / ``GRUModule``)."""
+    """Whether `module` contains a recurrent core (ours, or TorchRL's `LSTMModule` / `GRUModule`)."""
     return bool(_recurrent_cores(module))
 
 
@@ -56,7 +56,7 @@ def _primer(module: nn.Module) -> Compose:
 
 
 class DeterministicActor(TensorDictSequential):
-    """A ``TensorDictSequential`` actor writing ``"action"``; see :func:`make_actor`."""
+    """A `TensorDictSequential` actor writing `"action"`; see `make_actor`."""
 
     def make_tensordict_primer(self) -> Compose:
         """Environment transform that adds the recurrent-state entries (empty when not recurrent)."""
@@ -64,7 +64,7 @@ class DeterministicActor(TensorDictSequential):
 
 
 class StochasticActor(ProbabilisticActor):
-    """A ``ProbabilisticActor`` (Gaussian or GMM) writing ``"action"``; see :func:`make_actor`."""
+    """A `ProbabilisticActor` (Gaussian or GMM) writing `"action"`; see `make_actor`."""
 
     def make_tensordict_primer(self) -> Compose:
         """Environment transform that adds the recurrent-state entries (empty when not recurrent)."""
@@ -96,28 +96,28 @@ def make_actor(
     Args:
         obs_shapes: observation entries and their shapes (images HWC, 3 dims).
         action_dim: action size (7 for one arm).
-        head: ``"gmm"`` (K-mode mixture), ``"gaussian"`` or ``"deterministic"``.
+        head: `"gmm"` (K-mode mixture), `"gaussian"` or `"deterministic"`.
         mlp_dims: hidden sizes of the MLP before the output layer ((1024, 1024) for BC,
             () for BC-RNN, Tables 6-9).
-        rnn: ``None`` for a feed-forward actor, else options of the recurrent core:
-            ``hidden_size`` (default 400, or 1000 when there are images), ``num_layers``
-            (2) and ``kind`` (``"lstm"`` or ``"gru"``).
+        rnn: `None` for a feed-forward actor, else options of the recurrent core:
+            `hidden_size` (default 400, or 1000 when there are images), `num_layers`
+            (2) and `kind` (`"lstm"` or `"gru"`).
         num_modes, min_std, low_noise_eval: GMM / Gaussian head options (App. J).
-        goal_shapes: goal observation entries, read from ``("goal", *key)`` (a key that
-            already starts with ``"goal"`` is read as is), encoded alongside the
+        goal_shapes: goal observation entries, read from `("goal", *key)` (a key that
+            already starts with `"goal"` is read as is), encoded alongside the
             observation.
-        encoder_kwargs: options of :class:`~manipagents.modules.ObservationEncoder`
-            (``image_core``, ``image_feature_dim``, ``num_keypoints``,
-            ``learnable_temperature``, ``crop_size``).
+        encoder_kwargs: options of [`ObservationEncoder`][manipagents.modules.ObservationEncoder]
+            (`image_core`, `image_feature_dim`, `num_keypoints`,
+            `learnable_temperature`, `crop_size`).
         action_key: where the action is written.
 
     Returns:
-        A :class:`DeterministicActor` (writes the action), or a :class:`StochasticActor`
-        (writes ``"loc"``, ``"scale"`` (and ``"logits"``) and a sampled action; its
-        ``get_dist(td)`` returns the action distribution). Stochastic actors sample by
-        default (``InteractionType.RANDOM``); with low-noise evaluation in ``eval()``
+        A `DeterministicActor` (writes the action), or a `StochasticActor`
+        (writes `"loc"`, `"scale"` (and `"logits"`) and a sampled action; its
+        `get_dist(td)` returns the action distribution). Stochastic actors sample by
+        default (`InteractionType.RANDOM`); with low-noise evaluation in `eval()`
         this picks a mode and returns its mean (App. J). Intermediate features are
-        written to ``"embedding"`` (and ``"rnn_output"``).
+        written to `"embedding"` (and `"rnn_output"`).
 
     Examples:
         >>> import torch
@@ -170,15 +170,15 @@ def make_actor(
 
 
 class RNNHorizonPolicy(TensorDictModuleBase):
-    """Rollout wrapper that refreshes a recurrent actor's state every ``rnn_horizon`` steps.
+    """Rollout wrapper that refreshes a recurrent actor's state every `rnn_horizon` steps.
 
-    robomimic App. C.1: at test time ``a_t, h_{t+1} = pi(s_t, h_t)`` with ``h`` reset to
-    zero at the start of each episode and every ``rnn_horizon`` steps after it. Each
-    environment of a batch keeps its own step counter in ``counter_key`` (carried
+    robomimic App. C.1: at test time `a_t, h_{t+1} = pi(s_t, h_t)` with `h` reset to
+    zero at the start of each episode and every `rnn_horizon` steps after it. Each
+    environment of a batch keeps its own step counter in `counter_key` (carried
     from step to step like the recurrent state, so the environment needs
-    :meth:`make_tensordict_primer` as well as ``InitTracker()``); the actor is called
-    with ``is_init`` replaced by "episode start or counter multiple of the horizon",
-    while the ``is_init`` entry of the data itself is left untouched.
+    `make_tensordict_primer` as well as `InitTracker()`); the actor is called
+    with `is_init` replaced by "episode start or counter multiple of the horizon",
+    while the `is_init` entry of the data itself is left untouched.
 
     Examples:
         >>> import torch

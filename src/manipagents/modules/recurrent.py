@@ -1,27 +1,27 @@
 """Recurrent core that carries its state through TensorDicts (robomimic App. C.1, D.1).
 
-:class:`RecurrentCore` follows the contract of TorchRL's
-:class:`~torchrl.modules.LSTMModule` / :class:`~torchrl.modules.GRUModule`:
+`RecurrentCore` follows the contract of TorchRL's
+`LSTMModule` / `GRUModule`:
 
 * step mode (the default, used in rollouts): reads its state from
-  ``"recurrent_state_h"`` / ``"recurrent_state_c"`` (LSTM) or ``"recurrent_state"``
-  (GRU), each ``[..., num_layers, hidden_size]``, zeroes it where ``"is_init"`` is set,
-  and writes the next state to ``("next", <state key>)``;
-* recurrent mode (inside ``torchrl.modules.set_recurrent_mode(True)``, which every
-  ``LossModule.forward`` enters): runs over the last batch dimension of a ``[B, T]``
+  `"recurrent_state_h"` / `"recurrent_state_c"` (LSTM) or `"recurrent_state"`
+  (GRU), each `[..., num_layers, hidden_size]`, zeroes it where `"is_init"` is set,
+  and writes the next state to `("next", <state key>)`;
+* recurrent mode (inside `torchrl.modules.set_recurrent_mode(True)`, which every
+  `LossModule.forward` enters): runs over the last batch dimension of a `[B, T]`
   window from the state stored at its first step (zero when absent or where
-  ``is_init`` is set) and restarts from zero wherever ``is_init`` is set later on.
+  `is_init` is set) and restarts from zero wherever `is_init` is set later on.
 
-Environments need ``InitTracker()`` and :meth:`RecurrentCore.make_tensordict_primer`.
+Environments need `InitTracker()` and `RecurrentCore.make_tensordict_primer`.
 
-It is not TorchRL's module itself because, in recurrent mode, ``LSTMModule`` also
-materialises a ``[B, T, num_layers, hidden]`` next-state entry per state (zeros but
+It is not TorchRL's module itself because, in recurrent mode, `LSTMModule` also
+materialises a `[B, T, num_layers, hidden]` next-state entry per state (zeros but
 for the last step) and routes through extra copies; on CPU that made a 2x400 LSTM
-forward+backward on ``[100, 10]`` windows about 30% slower than the bare
-``nn.LSTM`` it wraps. Here a window without inner resets is one LSTM call, and
+forward+backward on `[100, 10]` windows about 30% slower than the bare
+`nn.LSTM` it wraps. Here a window without inner resets is one LSTM call, and
 recurrent mode writes only the per-step output (no next-state entries, which
 TorchRL documents as not to be trusted in that mode anyway). The LSTM is a
-:class:`~manipagents.modules.LSTM`: ``nn.LSTM`` with a faster layer kernel for CPU
+[`LSTM`][manipagents.modules.LSTM]: `nn.LSTM` with a faster layer kernel for CPU
 training passes.
 """
 
@@ -46,17 +46,17 @@ RECURRENT_KINDS = ("lstm", "gru")
 
 
 class RecurrentCore(TensorDictModuleBase):
-    """A ``num_layers``-layer LSTM (robomimic: 2 layers, 400 low-dim / 1000 image) or GRU.
+    """A `num_layers`-layer LSTM (robomimic: 2 layers, 400 low-dim / 1000 image) or GRU.
 
-    The last layer's hidden state at every step is written to ``out_key``.
+    The last layer's hidden state at every step is written to `out_key`.
 
     Args:
-        input_size: size of the ``in_key`` features.
+        input_size: size of the `in_key` features.
         hidden_size, num_layers: RNN size.
-        kind: ``"lstm"`` or ``"gru"``.
+        kind: `"lstm"` or `"gru"`.
         in_key, out_key: input features and per-step output.
-        state_key: prefix of the state entries (``<state_key>_h`` / ``_c`` for an
-            LSTM, ``<state_key>`` for a GRU), TorchRL's names by default.
+        state_key: prefix of the state entries (`<state_key>_h` / `_c` for an
+            LSTM, `<state_key>` for a GRU), TorchRL's names by default.
 
     Examples:
         >>> import torch
@@ -100,7 +100,7 @@ class RecurrentCore(TensorDictModuleBase):
 
     @property
     def recurrent_mode(self) -> bool:
-        """Whether the module runs over ``[B, T]`` windows (set by ``set_recurrent_mode``)."""
+        """Whether the module runs over `[B, T]` windows (set by `set_recurrent_mode`)."""
         return bool(recurrent_mode())
 
     def make_tensordict_primer(self) -> TensorDictPrimer:
@@ -109,8 +109,8 @@ class RecurrentCore(TensorDictModuleBase):
         return TensorDictPrimer({key: Unbounded(shape=shape) for key in self.state_keys}, expand_specs=True)
 
     def _initial_state(self, tensordict: TensorDictBase, batch: int, reset: torch.Tensor, x: torch.Tensor):
-        """Entering states ``[num_layers, batch, hidden]``: stored ones (at the first step of a
-        window in recurrent mode), zero where ``reset`` or when none are stored."""
+        """Entering states `[num_layers, batch, hidden]`: stored ones (at the first step of a
+        window in recurrent mode), zero where `reset` or when none are stored."""
         states = []
         for key in self.state_keys:
             value = tensordict.get(key, None)
@@ -147,7 +147,7 @@ class RecurrentCore(TensorDictModuleBase):
         return tensordict
 
     def _run_window(self, x: torch.Tensor, state, is_init: torch.Tensor) -> torch.Tensor:
-        """One RNN call over ``[B, T]``, or a step loop when episodes restart inside the window."""
+        """One RNN call over `[B, T]`, or a step loop when episodes restart inside the window."""
         if not bool(is_init[:, 1:].any()):
             return self.rnn(x, state)[0]
         outputs = []

@@ -1,9 +1,9 @@
 """Spatial softmax keypoints (Finn et al. 2016; robomimic App. D.1).
 
-For every keypoint map ``f_k`` (``[H, W]``) a softmax over the pixels gives an
-attention ``a_k(i, j) = exp(f_k(i, j) / T) / sum_{i', j'} exp(f_k(i', j') / T)``, and the
-keypoint is its expected position on a ``[-1, 1]`` grid:
-``x_k = sum_ij a_k(i, j) * x_j`` with ``x_j = -1 + 2 j / (W - 1)``, and likewise ``y_k``
+For every keypoint map `f_k` (`[H, W]`) a softmax over the pixels gives an
+attention `a_k(i, j) = exp(f_k(i, j) / T) / sum_{i', j'} exp(f_k(i', j') / T)`, and the
+keypoint is its expected position on a `[-1, 1]` grid:
+`x_k = sum_ij a_k(i, j) * x_j` with `x_j = -1 + 2 j / (W - 1)`, and likewise `y_k`
 over the rows.
 """
 
@@ -18,16 +18,16 @@ __all__ = ["SpatialSoftmax"]
 
 
 class SpatialSoftmax(nn.Module):
-    """Maps a feature map ``[N, C, H, W]`` to ``num_keypoints`` expected (x, y) pairs ``[N, K, 2]``.
+    """Maps a feature map `[N, C, H, W]` to `num_keypoints` expected (x, y) pairs `[N, K, 2]`.
 
     Args:
-        in_channels: channels ``C`` of the input feature map.
+        in_channels: channels `C` of the input feature map.
         height, width: spatial size of the input feature map.
-        num_keypoints: number of keypoints ``K``; a 1x1 convolution maps the ``C``
-            channels to ``K`` keypoint maps. ``None`` uses the ``C`` channels directly.
-        temperature: softmax temperature ``T`` (initial value when learnable).
-        learnable_temperature: learn ``log T`` (keeps ``T`` positive) instead of
-            keeping ``T`` fixed.
+        num_keypoints: number of keypoints `K`; a 1x1 convolution maps the `C`
+            channels to `K` keypoint maps. `None` uses the `C` channels directly.
+        temperature: softmax temperature `T` (initial value when learnable).
+        learnable_temperature: learn `log T` (keeps `T` positive) instead of
+            keeping `T` fixed.
 
     Examples:
         >>> import torch

@@ -1,30 +1,30 @@
 """Conditional VAE with a N(0, I) or a learned observation-conditioned GMM prior (robomimic App. C.2, D.2).
 
-Models ``p(x | c)``: what ``x`` is — BCQ's actions, or the subgoal observations of the
-HBC/IRIS planner — is up to the caller; ``c`` is an observation. Encoder, decoder and
-GMM prior each have their own :class:`~manipagents.modules.ObservationEncoder` over the
-condition keys, as in robomimic's ``VAE``.
+Models `p(x | c)`: what `x` is — BCQ's actions, or the subgoal observations of the
+HBC/IRIS planner — is up to the caller; `c` is an observation. Encoder, decoder and
+GMM prior each have their own [`ObservationEncoder`][manipagents.modules.ObservationEncoder] over the
+condition keys, as in robomimic's `VAE`.
 
-* encoder ``q(z | x, c) = N(mu, diag(exp(logvar)))`` with ``[mu, logvar] = MLP([x, phi_q(c)])``;
-* decoder ``x_hat = MLP([z, phi_p(c)])``, tanh-squashed when ``output_squash="tanh"``
+* encoder `q(z | x, c) = N(mu, diag(exp(logvar)))` with `[mu, logvar] = MLP([x, phi_q(c)])`;
+* decoder `x_hat = MLP([z, phi_p(c)])`, tanh-squashed when `output_squash="tanh"`
   (actions), unbounded otherwise (observations, subgoals);
-* prior ``"normal"``: ``N(0, I)``, ``KL`` in closed form
-  ``0.5 * sum(mu^2 + exp(logvar) - 1 - logvar)``;
-* prior ``"gmm"``: ``p(z | c) = sum_k w_k(c) N(mu_k(c), diag(exp(logvar_k(c))))`` with
-  ``K`` modes and learned (or uniform) weights; ``KL`` by the one-sample estimate
-  ``log q(z | x, c) - log p(z | c)`` at the reparameterised ``z`` that is also decoded.
+* prior `"normal"`: `N(0, I)`, `KL` in closed form
+  `0.5 * sum(mu^2 + exp(logvar) - 1 - logvar)`;
+* prior `"gmm"`: `p(z | c) = sum_k w_k(c) N(mu_k(c), diag(exp(logvar_k(c))))` with
+  `K` modes and learned (or uniform) weights; `KL` by the one-sample estimate
+  `log q(z | x, c) - log p(z | c)` at the reparameterised `z` that is also decoded.
 
-Log-variances are clamped to ``logvar_range`` ((-8, 30): ``log sigma`` in (-4, 15), as
+Log-variances are clamped to `logvar_range` ((-8, 30): `log sigma` in (-4, 15), as
 robomimic) when sampling and in the GMM log-densities; the closed-form KL uses the raw
 encoder output, as robomimic. Latents drawn from the prior are clipped to
-``[-latent_clip, latent_clip]`` when ``latent_clip`` is set (robomimic default: off).
+`[-latent_clip, latent_clip]` when `latent_clip` is set (robomimic default: off).
 
-The reconstruction loss is the squared error averaged over ``x``'s elements and the KL
-is summed over latent dimensions (robomimic ``VAE.reconstruction_loss``/``kl_loss``);
+The reconstruction loss is the squared error averaged over `x`'s elements and the KL
+is summed over latent dimensions (robomimic `VAE.reconstruction_loss`/`kl_loss`);
 both are returned per sample.
 
-Conditions are passed as a TensorDict holding :attr:`VAE.in_keys` (e.g. the batch, or
-``batch["next"]``) or, when there is a single condition key, as that tensor.
+Conditions are passed as a TensorDict holding `VAE.in_keys` (e.g. the batch, or
+`batch["next"]`) or, when there is a single condition key, as that tensor.
 """
 
 from __future__ import annotations
@@ -51,27 +51,27 @@ Condition = TensorDictBase | torch.Tensor | None
 
 
 def _log_normal(z: torch.Tensor, mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-    """``log N(z; mean, diag(exp(logvar)))`` summed over the last dim."""
+    """`log N(z; mean, diag(exp(logvar)))` summed over the last dim."""
     return -0.5 * (logvar + (z - mean).square() / logvar.exp() + _LOG_2PI).sum(-1)
 
 
 class VAE(nn.Module):
-    """Conditional VAE ``p(x | c)``; see the module docstring for the equations.
+    """Conditional VAE `p(x | c)`; see the module docstring for the equations.
 
     Args:
-        x_dim: size of the reconstructed vector ``x``.
-        condition_shapes: condition entries and their shapes; ``None`` for an
+        x_dim: size of the reconstructed vector `x`.
+        condition_shapes: condition entries and their shapes; `None` for an
             unconditional VAE (normal prior only).
-        latent_dim: size of ``z`` (14 for BCQ, 16 for the HBC planner).
+        latent_dim: size of `z` (14 for BCQ, 16 for the HBC planner).
         encoder_dims, decoder_dims: hidden sizes ((300, 400); (1024, 1024) for MH).
-        prior: ``"normal"`` or ``"gmm"`` (observation-conditioned, MH data).
+        prior: `"normal"` or `"gmm"` (observation-conditioned, MH data).
         prior_dims: hidden sizes of the GMM prior network.
-        num_modes: GMM modes ``K`` (10).
-        learn_mode_weights: learn the GMM weights; uniform ``1 / K`` otherwise.
-        output_squash: ``"tanh"`` to bound reconstructions to ``[-1, 1]`` (actions) or ``None``.
-        latent_clip: clip prior latents to ``[-latent_clip, latent_clip]`` when sampling.
+        num_modes: GMM modes `K` (10).
+        learn_mode_weights: learn the GMM weights; uniform `1 / K` otherwise.
+        output_squash: `"tanh"` to bound reconstructions to `[-1, 1]` (actions) or `None`.
+        latent_clip: clip prior latents to `[-latent_clip, latent_clip]` when sampling.
         logvar_range: clamp range of the log-variances.
-        **encoder_kwargs: options of :class:`~manipagents.modules.ObservationEncoder`.
+        **encoder_kwargs: options of [`ObservationEncoder`][manipagents.modules.ObservationEncoder].
 
     Examples:
         >>> import torch
@@ -149,25 +149,25 @@ class VAE(nn.Module):
         return encode_observation(encoder, condition)
 
     def encode(self, x: torch.Tensor, condition: Condition = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Posterior ``q(z | x, c)`` parameters ``(mean, logvar)``, each ``[*B, latent_dim]``."""
+        """Posterior `q(z | x, c)` parameters `(mean, logvar)`, each `[*B, latent_dim]`."""
         features = self._features(self.encoder_condition, condition)
         inputs = x if features is None else torch.cat([x, features], dim=-1)
         mean, logvar = self.encoder_mlp(inputs).chunk(2, dim=-1)
         return mean, logvar
 
     def reparameterize(self, mean: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
-        """``z = mean + exp(logvar / 2) * eps``, ``eps ~ N(0, I)``, with clamped ``logvar``."""
+        """`z = mean + exp(logvar / 2) * eps`, `eps ~ N(0, I)`, with clamped `logvar`."""
         std = (0.5 * logvar.clamp(*self.logvar_range)).exp()
         return mean + std * torch.randn_like(std)
 
     def decode(self, z: torch.Tensor, condition: Condition = None) -> torch.Tensor:
-        """``x_hat`` for latents ``z [*B, *S, latent_dim]`` and a condition of batch ``[*B]``."""
+        """`x_hat` for latents `z [*B, *S, latent_dim]` and a condition of batch `[*B]`."""
         features = self._features(self.decoder_condition, condition)
         out = self.decoder_mlp(z if features is None else cat_broadcast(features, z, features_first=False))
         return torch.tanh(out) if self.output_squash == "tanh" else out
 
     def prior_parameters(self, condition: Condition) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """GMM prior ``(means [*B, K, D], logvars [*B, K, D], log_weights [*B, K])`` (``prior="gmm"``)."""
+        """GMM prior `(means [*B, K, D], logvars [*B, K, D], log_weights [*B, K])` (`prior="gmm"`)."""
         if self.prior != "gmm":
             raise ValueError("prior_parameters is only defined for prior='gmm'")
         out = self.prior_mlp(self._features(self.prior_condition, condition))
@@ -183,7 +183,7 @@ class VAE(nn.Module):
     def kl(
         self, mean: torch.Tensor, logvar: torch.Tensor, z: torch.Tensor, condition: Condition = None
     ) -> torch.Tensor:
-        """``KL(q(z | x, c) || p(z | c))`` per sample, ``[*B]``; ``z`` is used by the GMM estimate only."""
+        """`KL(q(z | x, c) || p(z | c))` per sample, `[*B]`; `z` is used by the GMM estimate only."""
         if self.prior == "normal":
             return 0.5 * (mean.square() + logvar.exp() - 1.0 - logvar).sum(-1)
         means, logvars, log_weights = self.prior_parameters(condition)
@@ -192,9 +192,9 @@ class VAE(nn.Module):
         return log_q - log_p
 
     def loss_terms(self, x: torch.Tensor, condition: Condition = None) -> TensorDict:
-        """Per-sample ``reconstruction_loss`` (mean squared error) and ``kl_loss``, plus ``encoder_variance``.
+        """Per-sample `reconstruction_loss` (mean squared error) and `kl_loss`, plus `encoder_variance`.
 
-        The same reparameterised ``z`` feeds the decoder and the GMM KL estimate.
+        The same reparameterised `z` feeds the decoder and the GMM KL estimate.
         """
         mean, logvar = self.encode(x, condition)
         z = self.reparameterize(mean, logvar)
@@ -218,7 +218,7 @@ class VAE(nn.Module):
         return value.shape[: value.ndim - len(self.encoder_condition.obs_shapes[key])]
 
     def sample_prior(self, condition: Condition, n: int) -> torch.Tensor:
-        """``n`` latents per condition from the prior, ``[*B, n, latent_dim]`` (``[n, latent_dim]`` unconditional)."""
+        """`n` latents per condition from the prior, `[*B, n, latent_dim]` (`[n, latent_dim]` unconditional)."""
         if self.prior == "normal":
             reference = next(self.decoder_mlp.parameters())
             shape = (*self._batch_shape(condition), n, self.latent_dim)
@@ -233,5 +233,5 @@ class VAE(nn.Module):
         return z
 
     def sample(self, condition: Condition, n: int) -> torch.Tensor:
-        """``n`` decoded samples per condition, ``[*B, n, x_dim]`` (``[n, x_dim]`` unconditional)."""
+        """`n` decoded samples per condition, `[*B, n, x_dim]` (`[n, x_dim]` unconditional)."""
         return self.decode(self.sample_prior(condition, n), condition)

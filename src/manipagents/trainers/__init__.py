@@ -1,11 +1,14 @@
 """Offline training: configs and presets, the training loop, evaluation, checkpoints, logging.
 
-Example::
+For example:
 
-    from manipagents.trainers import apply_overrides, get_preset, train
+```python
+from manipagents.trainers import apply_overrides, get_preset, train
 
-    config = apply_overrides(get_preset("bc_rnn/low_dim/ph"), ["dataset=data/lift_ph", "env=Lift"])
-    result = train(config)  # prints the best-success / lowest-valid-loss / last table
+config = apply_overrides(get_preset("bc_rnn/low_dim/ph"), ["dataset=data/lift_ph", "env=Lift"])
+result = train(config)  # prints the best-success / lowest-valid-loss / last table
+```
+
 """
 
 from manipagents.trainers.algorithms import algorithm_builders, algorithm_names, build_algorithm, get_algorithm

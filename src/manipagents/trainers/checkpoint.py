@@ -1,17 +1,17 @@
 """Checkpoints: atomic writes of everything a run needs to be resumed or deployed.
 
-A checkpoint is one ``torch.save`` file holding plain tensors and containers only (it
-loads with ``weights_only=True``):
+A checkpoint is one `torch.save` file holding plain tensors and containers only (it
+loads with `weights_only=True`):
 
-* ``config`` — the run's :class:`~manipagents.trainers.config.TrainConfig` as a dict;
-* ``epoch`` / ``step`` — progress when it was written;
-* ``model`` — the loss module's state dict (every network, target copies included);
-* ``optimizers`` — one state dict per optimiser;
-* ``normalizer`` — the observation/action normaliser's buffers and modes (or None);
-* ``specs`` — observation shapes/dtypes and the action shape the networks were built for;
-* ``rng`` — torch (and CUDA), numpy and python RNG states plus the samplers' generators,
+* `config` — the run's [`TrainConfig`][manipagents.trainers.config.TrainConfig] as a dict;
+* `epoch` / `step` — progress when it was written;
+* `model` — the loss module's state dict (every network, target copies included);
+* `optimizers` — one state dict per optimiser;
+* `normalizer` — the observation/action normaliser's buffers and modes (or None);
+* `specs` — observation shapes/dtypes and the action shape the networks were built for;
+* `rng` — torch (and CUDA), numpy and python RNG states plus the samplers' generators,
   per process of a distributed run;
-* ``trainer`` — policy-selection state and the metric history.
+* `trainer` — policy-selection state and the metric history.
 
 Writes go to a temporary file in the same folder that is then renamed over the target,
 so a crash never leaves a truncated checkpoint.
@@ -34,7 +34,7 @@ CHECKPOINT_VERSION = 1
 
 
 def save_checkpoint(path: str | Path, payload: Mapping[str, Any]) -> Path:
-    """Atomically write ``payload`` (plus a format version) to ``path``."""
+    """Atomically write `payload` (plus a format version) to `path`."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -52,7 +52,7 @@ def save_checkpoint(path: str | Path, payload: Mapping[str, Any]) -> Path:
 
 
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Read a checkpoint written by :func:`save_checkpoint`."""
+    """Read a checkpoint written by `save_checkpoint`."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"checkpoint {path} does not exist")
@@ -64,7 +64,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 
 
 def capture_rng_state(generators: Mapping[str, torch.Generator] | None = None) -> dict[str, Any]:
-    """The global torch / CUDA / numpy / python RNG states and those of ``generators``."""
+    """The global torch / CUDA / numpy / python RNG states and those of `generators`."""
     kind, keys, pos, has_gauss, cached = np.random.get_state()
     return {
         "torch": torch.get_rng_state(),
@@ -82,7 +82,7 @@ def capture_rng_state(generators: Mapping[str, torch.Generator] | None = None) -
 
 
 def restore_rng_state(state: Mapping[str, Any], generators: Mapping[str, torch.Generator] | None = None) -> None:
-    """Undo :func:`capture_rng_state`: set the global RNGs and ``generators`` back."""
+    """Undo `capture_rng_state`: set the global RNGs and `generators` back."""
     torch.set_rng_state(state["torch"])
     if state["cuda"] and torch.cuda.is_available():
         torch.cuda.set_rng_state_all(state["cuda"])

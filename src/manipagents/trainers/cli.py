@@ -1,10 +1,10 @@
-"""``manipagents train CONFIG_OR_PRESET dataset=PATH env=Lift key=value ...``.
+"""`manipagents train CONFIG_OR_PRESET dataset=PATH env=Lift key=value ...`.
 
-``CONFIG_OR_PRESET`` is a preset name (``manipagents train --list-presets``) or a
-``.json`` / ``.yaml`` config file; ``key=value`` pairs override any config entry
-(``train.num_epochs=200``, ``algo.rnn.hidden_size=1000``, ``eval.rollouts=20``, ...).
-``--resume RUN_DIR`` continues an interrupted run (overrides apply on top of its saved
-config). Launch with ``torchrun --nproc_per_node=N -m manipagents.cli train ...`` to train
+`CONFIG_OR_PRESET` is a preset name (`manipagents train --list-presets`) or a
+`.json` / `.yaml` config file; `key=value` pairs override any config entry
+(`train.num_epochs=200`, `algo.rnn.hidden_size=1000`, `eval.rollouts=20`, ...).
+`--resume RUN_DIR` continues an interrupted run (overrides apply on top of its saved
+config). Launch with `torchrun --nproc_per_node=N -m manipagents.cli train ...` to train
 data-parallel.
 """
 
@@ -18,7 +18,7 @@ __all__ = ["add_train_arguments", "run_train", "resolve_config"]
 
 
 def add_train_arguments(parser: argparse.ArgumentParser) -> None:
-    """Add the ``train`` sub-command's arguments to ``parser``."""
+    """Add the `train` sub-command's arguments to `parser`."""
     parser.description = __doc__
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.add_argument("config", nargs="?", help="preset name (e.g. bc_rnn/low_dim/ph) or config file (.json/.yaml)")
@@ -29,7 +29,7 @@ def add_train_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def resolve_config(name: str, overrides: list[str]):
-    """A preset or config file with ``overrides`` applied."""
+    """A preset or config file with `overrides` applied."""
     from .config import apply_overrides, load_config
     from .presets import get_preset
 
@@ -39,7 +39,7 @@ def resolve_config(name: str, overrides: list[str]):
 
 
 def run_train(args: argparse.Namespace) -> int:
-    """Run the ``train`` sub-command."""
+    """Run the `train` sub-command."""
     from .config import config_to_dict
     from .presets import preset_names
 

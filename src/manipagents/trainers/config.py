@@ -52,16 +52,16 @@ class ObservationConfig:
     """Which observations the networks read and how they are encoded (robomimic App. D.1).
 
     Attributes:
-        keys: LeRobot feature names (``"observation.robot0_eef_pos"``, ...); empty means
-            the defaults of ``obs_mode`` (robomimic's low-dim set: end-effector position
+        keys: LeRobot feature names (`"observation.robot0_eef_pos"`, ...); empty means
+            the defaults of `obs_mode` (robomimic's low-dim set: end-effector position
             and quaternion, gripper joints and the object features; for images the same
             proprioception plus the agent-view and wrist cameras).
         normalize: standardise low-dim observations with the dataset statistics
             (robomimic's low-dim default is no normalisation).
-        normalize_actions: map actions from their dataset range to ``[-1, 1]`` (and
-            back at rollout); off by default since the datasets store ``[-1, 1]`` actions.
-        image_core: ``"resnet18"`` (+ SpatialSoftmax + linear) or ``"shallow_conv"``.
-        image_pool: ``"spatial_softmax"`` or ``"flatten"``; None for the core's own
+        normalize_actions: map actions from their dataset range to `[-1, 1]` (and
+            back at rollout); off by default since the datasets store `[-1, 1]` actions.
+        image_core: `"resnet18"` (+ SpatialSoftmax + linear) or `"shallow_conv"`.
+        image_pool: `"spatial_softmax"` or `"flatten"`; None for the core's own
             (ResNet-18: spatial softmax, shallow convolutions: flatten).
         image_feature_dim: output size of each image encoder.
         num_keypoints: SpatialSoftmax keypoints per image.
@@ -94,11 +94,11 @@ class TrainingConfig:
             on every episode / skips validation (the MG presets: robomimic trains on
             all of an MG dataset, App. B.2).
         filter_key: restrict both splits to a named subset of episodes.
-        checkpoint_every: epochs between two writes of the resumable ``last`` checkpoint.
+        checkpoint_every: epochs between two writes of the resumable `last` checkpoint.
         num_threads: torch intra-op threads (None leaves torch's default).
-        precision: ``"fp32"``, or ``"bf16"`` to run the recurrent cores and image trunks
+        precision: `"fp32"`, or `"bf16"` to run the recurrent cores and image trunks
             in bfloat16 autocast (heads, losses and optimiser states stay float32; see
-            :mod:`manipagents.trainers.cores`).
+            `manipagents.trainers.cores`).
         init_weights: a checkpoint whose network weights the run starts from (fine-tuning:
             epochs, optimisers and RNG streams start afresh; the networks must match).
     """
@@ -123,10 +123,10 @@ class EvalConfig:
     Attributes:
         every_epochs: E (0 disables rollouts during training).
         rollouts: R rollouts per evaluation.
-        horizon: maximum rollout length; None uses robomimic Table 5 for ``env`` and
-            ``dataset_type``.
+        horizon: maximum rollout length; None uses robomimic Table 5 for `env` and
+            `dataset_type`.
         num_envs: environments stepped together (R is split across them).
-        parallel: step the environments in worker processes (``ParallelEnv``).
+        parallel: step the environments in worker processes (`ParallelEnv`).
         terminate_on_success: end an episode at the first success (robomimic's default).
         deterministic: act with the policy's deterministic sample (for a GMM, the most
             likely mode's mean) instead of sampling (robomimic samples a mode, with
@@ -154,7 +154,7 @@ class LoggingConfig:
     """Where metrics go.
 
     Attributes:
-        backend: ``"csv"`` (always available), ``"tensorboard"`` or ``"wandb"``.
+        backend: `"csv"` (always available), `"tensorboard"` or `"wandb"`.
         plot: write the learning-curve PNG (success rate and validation loss vs epoch).
         progress: show tqdm progress bars.
         project: project name for W&B.
@@ -188,17 +188,17 @@ class TrainConfig:
     """Everything that defines one offline training run.
 
     Attributes:
-        algorithm: registered algorithm name (``"bc"``, ``"bc_rnn"``, ...); selects the
-            type of ``algo``.
+        algorithm: registered algorithm name (`"bc"`, `"bc_rnn"`, ...); selects the
+            type of `algo`.
         dataset: LeRobot dataset folder.
         dataset_cache: memory-map cache folder for the dataset (None: the reader's default).
-        env: evaluation task (``"Lift"``, ...); None reads it from the dataset metadata.
-        dataset_type: ``"ph"``, ``"mh"`` or ``"mg"`` (rollout horizons of Table 5).
-        obs_mode: ``"low_dim"`` or ``"image"``.
+        env: evaluation task (`"Lift"`, ...); None reads it from the dataset metadata.
+        dataset_type: `"ph"`, `"mh"` or `"mg"` (rollout horizons of Table 5).
+        obs_mode: `"low_dim"` or `"image"`.
         seed: seeds torch, numpy, python, the samplers and the evaluation envs.
-        device: training device (``"cpu"``, ``"cuda"``, ``"cuda:1"``); None picks CUDA
+        device: training device (`"cpu"`, `"cuda"`, `"cuda:1"`); None picks CUDA
             when available.
-        output_dir / name: the run is written to ``output_dir/name``.
+        output_dir / name: the run is written to `output_dir/name`.
         observation / train / eval / logging: see their classes.
         algo: the algorithm's hyperparameters.
     """
@@ -229,7 +229,7 @@ class TrainConfig:
 
     @property
     def run_name(self) -> str:
-        """``name``, or ``<algorithm>_<obs_mode>_<dataset_type>_seed<seed>``."""
+        """`name`, or `<algorithm>_<obs_mode>_<dataset_type>_seed<seed>`."""
         return self.name or f"{self.algorithm}_{self.obs_mode}_{self.dataset_type}_seed{self.seed}"
 
 
@@ -242,9 +242,9 @@ def config_to_dict(config: Any) -> dict[str, Any]:
 
 
 def config_from_dict(data: Mapping[str, Any]) -> TrainConfig:
-    """Rebuild a :class:`TrainConfig` from :func:`config_to_dict`'s output, strictly.
+    """Rebuild a `TrainConfig` from `config_to_dict`'s output, strictly.
 
-    Missing keys take their defaults; unknown keys raise :class:`ConfigError`.
+    Missing keys take their defaults; unknown keys raise `ConfigError`.
     """
     if not isinstance(data, Mapping):
         raise ConfigError(f"a config must be a mapping, got {type(data).__name__}")
@@ -321,11 +321,11 @@ def _coerce(hint: Any, value: Any, path: str) -> Any:
 
 
 def apply_overrides(config: TrainConfig, overrides: Iterable[str]) -> TrainConfig:
-    """Return a copy of ``config`` with dotted ``key=value`` overrides applied.
+    """Return a copy of `config` with dotted `key=value` overrides applied.
 
-    Values are parsed against the field's type: numbers, ``true``/``false``,
-    ``none``/``null``, lists as ``[1024,1024]``, ``1024,1024`` or ``[]``, strings as is.
-    ``algorithm=NAME`` is applied first and resets ``algo`` to that algorithm's defaults.
+    Values are parsed against the field's type: numbers, `true`/`false`,
+    `none`/`null`, lists as `[1024,1024]`, `1024,1024` or `[]`, strings as is.
+    `algorithm=NAME` is applied first and resets `algo` to that algorithm's defaults.
 
     >>> cfg = apply_overrides(TrainConfig(), ["train.batch_size=32", "algo.actor.mlp_dims=[64,64]"])
     >>> cfg.train.batch_size, cfg.algo.actor.mlp_dims
@@ -414,14 +414,14 @@ def _parse_scalar(raw: str) -> Any:
 
 
 def save_config(config: TrainConfig, path: str | Path) -> Path:
-    """Write ``config`` as JSON."""
+    """Write `config` as JSON."""
     path = Path(path)
     path.write_text(json.dumps(config_to_dict(config), indent=2) + "\n")
     return path
 
 
 def load_config(path: str | Path) -> TrainConfig:
-    """Read a config written by :func:`save_config` (``.json``) or a ``.yaml`` file."""
+    """Read a config written by `save_config` (`.json`) or a `.yaml` file."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"config file {path} does not exist")

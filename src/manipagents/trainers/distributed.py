@@ -1,11 +1,11 @@
-"""Data-parallel offline training with ``torch.distributed``.
+"""Data-parallel offline training with `torch.distributed`.
 
-Launch the same command on every process with ``torchrun`` (``torchrun --nproc_per_node=2
--m manipagents.cli train ...``): each rank samples its own batches (its sampler has its own
+Launch the same command on every process with `torchrun` (`torchrun --nproc_per_node=2
+-m manipagents.cli train ...`): each rank samples its own batches (its sampler has its own
 seed, derived from the run's seed and the rank), computes its loss and gradients, and the gradients are averaged across
 ranks with one all-reduce per step before every rank applies the same optimiser step —
-so the replicas stay identical, and the effective batch size is ``world_size x
-batch_size``. The backend is gloo on CPU and NCCL on CUDA. Rank 0 alone validates,
+so the replicas stay identical, and the effective batch size is `world_size x
+batch_size`. The backend is gloo on CPU and NCCL on CUDA. Rank 0 alone validates,
 evaluates, logs and writes checkpoints.
 """
 
@@ -42,7 +42,7 @@ class DistributedContext:
         return self.rank == 0
 
     def all_reduce_gradients(self, parameters: Iterable[nn.Parameter]) -> None:
-        """Replace every ``.grad`` by its mean over the ranks (one flat all-reduce per dtype/device)."""
+        """Replace every `.grad` by its mean over the ranks (one flat all-reduce per dtype/device)."""
         if not self.enabled:
             return
         groups: dict[tuple[torch.dtype, torch.device], list[torch.Tensor]] = {}
@@ -65,7 +65,7 @@ class DistributedContext:
                 dist.broadcast(tensor.data, src=0)
 
     def all_gather_object(self, obj: Any) -> list[Any]:
-        """``[obj of rank 0, obj of rank 1, ...]`` on every rank."""
+        """`[obj of rank 0, obj of rank 1, ...]` on every rank."""
         if not self.enabled:
             return [obj]
         out: list[Any] = [None] * self.world_size
@@ -84,9 +84,9 @@ class DistributedContext:
 def init_distributed(device: str | torch.device | None = None, *, timeout_s: float = 3600.0) -> tuple[DistributedContext, torch.device | None]:
     """Join the process group described by torchrun's environment variables.
 
-    Without ``WORLD_SIZE`` (or with ``WORLD_SIZE=1``) this is a single-process run and
+    Without `WORLD_SIZE` (or with `WORLD_SIZE=1`) this is a single-process run and
     nothing is initialised. Returns the context and the device this rank trains on
-    (``cuda:LOCAL_RANK`` for a CUDA ``device``, else ``device`` unchanged).
+    (`cuda:LOCAL_RANK` for a CUDA `device`, else `device` unchanged).
     """
     world_size = int(os.environ.get("WORLD_SIZE", "1"))
     if world_size <= 1:

@@ -2,7 +2,7 @@
 
 robomimic App. B.2: a checkpoint is scored by R rollouts of at most the task's horizon
 (Table 5), an episode counting as a success if the task is solved at any step (the
-evaluation envs end an episode at success). The R rollouts run ``num_envs`` at a time
+evaluation envs end an episode at success). The R rollouts run `num_envs` at a time
 in one batched TorchRL env; an environment that finishes its episode is reset and its
 later steps are ignored until the round ends.
 """
@@ -34,7 +34,7 @@ class RolloutPolicy(TensorDictModuleBase):
     action back to the env's range and writes the policy's outputs back.
 
     Args:
-        policy: the rollout policy of :class:`~manipagents.trainers.AlgorithmParts`.
+        policy: the rollout policy of [`AlgorithmParts`][manipagents.trainers.AlgorithmParts].
         normalizer: the training-time normaliser (None when training used raw data).
         device: the policy's device (None: the env's).
         deterministic: act with the distribution's deterministic sample (a GMM's most
@@ -82,18 +82,18 @@ def evaluate(
     seed: int | None = None,
     success_key: NestedKey = ("next", "success"),
 ) -> EvalResult:
-    """Roll ``policy`` out until ``num_rollouts`` episodes have ended; summarise them.
+    """Roll `policy` out until `num_rollouts` episodes have ended; summarise them.
 
     Args:
-        env: a batched env (``batch_size=[num_envs]``) that ends episodes by itself
-            (``StepCounter(max_steps=horizon)``, termination at success).
-        policy: reads the env's TensorDict and writes ``"action"``.
+        env: a batched env (`batch_size=[num_envs]`) that ends episodes by itself
+            (`StepCounter(max_steps=horizon)`, termination at success).
+        policy: reads the env's TensorDict and writes `"action"`.
         num_rollouts: R.
         max_steps: safety bound on the steps of one round (the horizon).
-        seed: reseed ``env`` first, so the same seed evaluates on the same initial states.
+        seed: reseed `env` first, so the same seed evaluates on the same initial states.
         success_key: the env's per-step success flag.
 
-    The policy runs in whatever mode it is in: put it in ``eval()`` first (e.g. for
+    The policy runs in whatever mode it is in: put it in `eval()` first (e.g. for
     low-noise GMM sampling and centre crops).
     """
     if num_rollouts < 1:
@@ -145,7 +145,7 @@ def record_video(
     frame_key: NestedKey,
     seed: int | None = None,
 ) -> np.ndarray:
-    """One episode in the first env of ``env``: the frames at ``frame_key`` (uint8 ``[T, H, W, 3]``)."""
+    """One episode in the first env of `env`: the frames at `frame_key` (uint8 `[T, H, W, 3]`)."""
     if seed is not None:
         env.set_seed(seed)
     td = env.reset()

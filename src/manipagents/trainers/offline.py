@@ -11,7 +11,7 @@ entries the loss declares in its `in_keys`.
 
 Reproducibility: the replay buffers sample with their own seeded generators,
 evaluation seeds the RNGs per epoch and restores them afterwards, and every checkpoint
-stores the RNG states, so ``resume`` continues an interrupted run with the same losses as an
+stores the RNG states, so `resume` continues an interrupted run with the same losses as an
 uninterrupted one (on CPU, same seed).
 """
 
@@ -110,7 +110,7 @@ class OfflineTrainer:
         logger: per-epoch metrics.
         context: this process's place in a data-parallel run.
         device: the training device.
-        callbacks: called as ``callback(trainer, epoch, metrics)`` after every epoch.
+        callbacks: called as `callback(trainer, epoch, metrics)` after every epoch.
     """
 
     def __init__(
@@ -153,7 +153,7 @@ class OfflineTrainer:
     # ------------------------------------------------------------------ loop
 
     def fit(self) -> TrainResult:
-        """Train from the current epoch to ``train.num_epochs``; report the three checkpoints."""
+        """Train from the current epoch to `train.num_epochs`; report the three checkpoints."""
         cfg = self.config
         total = cfg.train.num_epochs * cfg.train.steps_per_epoch
         show = cfg.logging.progress and self.context.is_main
@@ -203,7 +203,7 @@ class OfflineTrainer:
         return metrics
 
     def optimize(self, batch: TensorDictBase) -> TensorDictBase:
-        """One gradient step of every optimiser on ``batch``; returns the detached loss entries.
+        """One gradient step of every optimiser on `batch`; returns the detached loss entries.
 
         Each optimiser group's terms are back-propagated into that group's parameters
         only; gradients are averaged across ranks before the steps; target networks are
@@ -227,7 +227,7 @@ class OfflineTrainer:
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
-        """Mean loss entries over ``train.validation_batches`` batches of the validation split."""
+        """Mean loss entries over `train.validation_batches` batches of the validation split."""
         if self.valid_buffer is None or self.config.train.validation_batches < 1:
             return {}
         loss = self.parts.loss
@@ -247,7 +247,7 @@ class OfflineTrainer:
         return epoch % every == 0 or epoch == self.config.train.num_epochs
 
     def evaluate_policy(self, epoch: int) -> EvalResult:
-        """R rollouts of the current weights, with RNGs seeded by ``epoch``.
+        """R rollouts of the current weights, with RNGs seeded by `epoch`.
 
         The global RNG states are restored afterwards, so evaluations do not change training.
         """
@@ -283,7 +283,7 @@ class OfflineTrainer:
 
     @property
     def horizon(self) -> int:
-        """Rollout horizon: ``eval.horizon`` or robomimic Table 5."""
+        """Rollout horizon: `eval.horizon` or robomimic Table 5."""
         return self.config.eval.horizon or rollout_horizon(self.config.env, self.config.dataset_type)
 
     def rollout_policy(self) -> RolloutPolicy:
@@ -339,7 +339,7 @@ class OfflineTrainer:
         return self.run_dir / "checkpoints" / f"{tag}.pt"
 
     def save(self, tags: Iterable[str], *, final: bool = False) -> None:
-        """Write the checkpoints named by ``tags`` (collective in a data-parallel run)."""
+        """Write the checkpoints named by `tags` (collective in a data-parallel run)."""
         rng = self.context.all_gather_object(capture_rng_state(self.generators))
         if not self.context.is_main or self.run_dir is None:
             return
@@ -353,7 +353,7 @@ class OfflineTrainer:
             save_checkpoint(self.checkpoint_path(tag), payload)
 
     def state_dict(self, rng: list[dict[str, Any]] | None = None) -> dict[str, Any]:
-        """The checkpoint payload (see :mod:`manipagents.trainers.checkpoint`)."""
+        """The checkpoint payload (see `manipagents.trainers.checkpoint`)."""
         return {
             "config": config_to_dict(self.config),
             "epoch": self.epoch,
@@ -367,7 +367,7 @@ class OfflineTrainer:
         }
 
     def load_state_dict(self, payload: Mapping[str, Any]) -> None:
-        """Restore a checkpoint written by :meth:`save`, RNG states included."""
+        """Restore a checkpoint written by `save`, RNG states included."""
         self.parts.loss.load_state_dict(payload["model"])
         saved = payload["optimizers"]
         for group in self.parts.optimizers:
@@ -410,7 +410,7 @@ def _eval_metrics(result: EvalResult) -> dict[str, float]:
 
 
 def derive_seed(seed: int, *stream: int) -> int:
-    """An independent 31-bit seed for stream ``stream`` of run seed ``seed``."""
+    """An independent 31-bit seed for stream `stream` of run seed `seed`."""
     return int(np.random.SeedSequence([seed, *stream]).generate_state(1)[0] & 0x7FFFFFFF)
 
 
@@ -450,7 +450,7 @@ def data_spec(source: Any, obs_names: Sequence[str]) -> DataSpec:
 
 
 def make_normalizer(config: TrainConfig, source: Any, spec: DataSpec) -> Normalizer | None:
-    """The normaliser ``config.observation`` asks for (None if neither observations nor actions)."""
+    """The normaliser `config.observation` asks for (None if neither observations nor actions)."""
     modes: dict[str, str] = {}
     if config.observation.normalize:
         modes.update({key_to_feature(k): "mean_std" for k, s in spec.obs_shapes.items() if len(s) != 3})
@@ -467,7 +467,7 @@ def normalizer_state(normalizer: Normalizer | None) -> dict[str, Any] | None:
 
 
 def normalizer_from_state(state: Mapping[str, Any] | None) -> Normalizer | None:
-    """Rebuild a normaliser from :func:`normalizer_state` without the dataset."""
+    """Rebuild a normaliser from `normalizer_state` without the dataset."""
     if state is None:
         return None
     modes = dict(state["modes"])
@@ -491,10 +491,10 @@ def make_eval_env(
     seed: int,
     image_size: int = 84,
 ) -> EnvBase:
-    """The evaluation env of ``config``: ``num_envs`` batched tasks with the policy's transforms.
+    """The evaluation env of `config`: `num_envs` batched tasks with the policy's transforms.
 
-    Episodes end at the rollout horizon (``eval.horizon`` or robomimic Table 5) and, with
-    ``eval.terminate_on_success``, at the first success.
+    Episodes end at the rollout horizon (`eval.horizon` or robomimic Table 5) and, with
+    `eval.terminate_on_success`, at the first success.
     """
     from manipagents.envs import make_env
 
@@ -523,8 +523,8 @@ def _image_size(spec: DataSpec) -> int | None:
 
 
 def build_parts(config: TrainConfig, spec: DataSpec, source: Any, device: torch.device) -> AlgorithmParts:
-    """The algorithm's parts for ``config``, created on ``device``, with the cores set up
-    as ``train.precision`` says (:func:`~manipagents.trainers.cores.configure_cores`)."""
+    """The algorithm's parts for `config`, created on `device`, with the cores set up
+    as `train.precision` says ([`configure_cores`][manipagents.trainers.cores.configure_cores])."""
     with device:  # networks and optimiser states are created on the training device
         parts = build_algorithm(config, spec, source)
     configure_cores([parts.loss, parts.policy], bf16=config.train.precision == "bf16")
@@ -679,21 +679,21 @@ def train(
     checkpoint: Mapping[str, Any] | None = None,
     run_dir: str | Path | None = None,
 ) -> TrainResult:
-    """Train ``config`` end to end: dataset → replay buffer → loss → rollouts → checkpoints.
+    """Train `config` end to end: dataset → replay buffer → loss → rollouts → checkpoints.
 
     Args:
-        config: the run (see :func:`~manipagents.trainers.get_preset` and
-            :func:`~manipagents.trainers.apply_overrides`).
-        source: an opened dataset (default: ``load_lerobot(config.dataset)``).
-        env_factory: ``env_factory(parts) -> EnvBase`` building the batched evaluation
-            env (default: ``config.env`` through :func:`make_eval_env`; rollouts are
-            skipped when there is no env and ``eval.every_epochs`` is 0).
-        callbacks: called as ``callback(trainer, epoch, metrics)`` after every epoch.
-        checkpoint: a loaded checkpoint to continue from (see :func:`resume`).
-        run_dir: the run folder (default: a new ``output_dir/run_name/<timestamp>``).
+        config: the run (see [`get_preset`][manipagents.trainers.get_preset] and
+            [`apply_overrides`][manipagents.trainers.apply_overrides]).
+        source: an opened dataset (default: `load_lerobot(config.dataset)`).
+        env_factory: `env_factory(parts) -> EnvBase` building the batched evaluation
+            env (default: `config.env` through `make_eval_env`; rollouts are
+            skipped when there is no env and `eval.every_epochs` is 0).
+        callbacks: called as `callback(trainer, epoch, metrics)` after every epoch.
+        checkpoint: a loaded checkpoint to continue from (see `resume`).
+        run_dir: the run folder (default: a new `output_dir/run_name/<timestamp>`).
 
-    Runs data-parallel when launched by ``torchrun`` (see
-    :mod:`manipagents.trainers.distributed`).
+    Runs data-parallel when launched by `torchrun` (see
+    `manipagents.trainers.distributed`).
     """
     context, device = _training_device(config)
     source = source if source is not None else _load_source(config)
@@ -737,13 +737,13 @@ def resume(
     env_factory: Callable[[AlgorithmParts], EnvBase] | None = None,
     callbacks: Sequence[Callback] = (),
 ) -> TrainResult:
-    """Continue an interrupted run from its ``last`` checkpoint.
+    """Continue an interrupted run from its `last` checkpoint.
 
     Args:
-        run: the run folder (holding ``checkpoints/last.pt``) or a checkpoint file.
-        overrides: ``key=value`` changes on top of the saved config (e.g.
-            ``train.num_epochs=3000`` to train longer).
-        source, env_factory, callbacks: as in :func:`train`.
+        run: the run folder (holding `checkpoints/last.pt`) or a checkpoint file.
+        overrides: `key=value` changes on top of the saved config (e.g.
+            `train.num_epochs=3000` to train longer).
+        source, env_factory, callbacks: as in `train`.
     """
     run = Path(run)
     path = run / "checkpoints" / "last.pt" if run.is_dir() else run
@@ -758,8 +758,8 @@ class LoadedPolicy:
     """A trained policy rebuilt from a checkpoint, ready for rollouts.
 
     Attributes:
-        policy: the rollout policy in ``eval()`` mode (normalisation included).
-        parts: the algorithm's parts (``parts.env_transforms`` must be added to the env).
+        policy: the rollout policy in `eval()` mode (normalisation included).
+        parts: the algorithm's parts (`parts.env_transforms` must be added to the env).
         config: the run's config.
         epoch: the epoch the checkpoint was written at.
         spec: the observation/action specs the networks were built for.

@@ -2,7 +2,7 @@
 
 The paper evaluates every checkpoint online and reports the best; it also shows that the
 two offline criteria used in practice, the lowest validation loss and the last epoch,
-select much worse policies. :class:`PolicySelection` tracks all three so a run can
+select much worse policies. `PolicySelection` tracks all three so a run can
 report them side by side.
 """
 
@@ -31,10 +31,10 @@ class EvalResult:
 class PolicySelection:
     """Which epoch each selection criterion picks, given the results seen so far.
 
-    * ``best_success``: the evaluated epoch with the highest success rate; ties go to the
+    * `best_success`: the evaluated epoch with the highest success rate; ties go to the
       higher mean return, then to the earlier epoch.
-    * ``best_valid``: the epoch with the lowest validation loss (earliest on ties).
-    * ``last``: the latest epoch.
+    * `best_valid`: the epoch with the lowest validation loss (earliest on ties).
+    * `last`: the latest epoch.
 
     >>> sel = PolicySelection()
     >>> sel.update(1, valid_loss=2.0)
@@ -53,7 +53,7 @@ class PolicySelection:
         self.last: int | None = None
 
     def update(self, epoch: int, *, valid_loss: float | None = None, evaluation: EvalResult | None = None) -> list[str]:
-        """Record ``epoch``'s results; return the tags whose checkpoint is now ``epoch``."""
+        """Record `epoch`'s results; return the tags whose checkpoint is now `epoch`."""
         if self.last is not None and epoch <= self.last:
             raise ValueError(f"epochs must increase: got {epoch} after {self.last}")
         changed = []

@@ -43,18 +43,18 @@ __all__ = [
 def make_demonstrator(
     task: str, profile: str | OperatorProfile = "ph", seed: int | None = None, *, operator: int | None = None
 ) -> ScriptedOperator:
-    """A scripted operator for ``task`` (``"Lift"``, ``"can"``, ..., or ``"jaco/lift_brick"``).
+    """A scripted operator for `task` (`"Lift"`, `"can"`, ..., or `"jaco/lift_brick"`).
 
     Args:
         task: task name.
-        profile: ``"ph"``, ``"better"``, ``"okay"``, ``"worse"``, ``"toss"`` or an
-            :class:`OperatorProfile` (e.g. :func:`mg_profile`).
+        profile: `"ph"`, `"better"`, `"okay"`, `"worse"`, `"toss"` or an
+            `OperatorProfile` (e.g. `mg_profile`).
         seed: seed of the operator's randomness.
         operator: index of an individual operator of that quality
-            (:func:`operator_style`); ``None`` uses the profile as is.
+            (`operator_style`); `None` uses the profile as is.
 
-    The result has ``reset(obs)``, ``act(obs) -> np.ndarray`` (7-D float32 actions) and a
-    ``done`` flag; it reads the low-dim observation dict (``object`` included).
+    The result has `reset(obs)`, `act(obs) -> np.ndarray` (7-D float32 actions) and a
+    `done` flag; it reads the low-dim observation dict (`object` included).
     """
     if task.startswith("jaco/"):
         from manipagents.envs.jaco import JacoDemonstrator

@@ -1,7 +1,7 @@
 """The scripted operator: a task script driven by an operator profile.
 
 Each attempt is *approach* (above the grasp point, gripper open, hand turned to the
-object), *descend*, *close* (wait ``settle`` steps), then the script's carry phases. A
+object), *descend*, *close* (wait `settle` steps), then the script's carry phases. A
 missed grasp (the fingers closed on nothing), a drop, a stuck phase or an object that
 ends up in the wrong place makes the operator back off upwards and start a new attempt.
 Motions are proportional steps towards the target, capped at the profile's speed, plus
@@ -34,15 +34,15 @@ _MAX_ROT_STEP = 0.2
 
 
 class ScriptedOperator:
-    """A demonstrator: ``reset(obs)`` at the episode start, then ``act(obs)`` every step.
+    """A demonstrator: `reset(obs)` at the episode start, then `act(obs)` every step.
 
     Args:
-        script: the task's :class:`~manipagents.envs.demonstrators.scripts.TaskScript`.
-        profile: the operator's :class:`~manipagents.envs.demonstrators.profiles.OperatorProfile`.
+        script: the task's [`TaskScript`][manipagents.envs.demonstrators.scripts.TaskScript].
+        profile: the operator's [`OperatorProfile`][manipagents.envs.demonstrators.profiles.OperatorProfile].
         seed: seed of the operator's own randomness (noise, aiming, hesitation).
 
-    ``done`` becomes true when the operator considers the demonstration over (placed and
-    backed off, thrown the object away, or given up). ``failures`` counts failed attempts.
+    `done` becomes true when the operator considers the demonstration over (placed and
+    backed off, thrown the object away, or given up). `failures` counts failed attempts.
     """
 
     def __init__(self, script: TaskScript, profile: OperatorProfile, seed: int | None = None) -> None:
@@ -115,7 +115,7 @@ class ScriptedOperator:
 
     # ------------------------------------------------------------------ acting
     def act(self, obs: Obs) -> np.ndarray:
-        """The next 7-D action (float32, in ``[-1, 1]``)."""
+        """The next 7-D action (float32, in `[-1, 1]`)."""
         self._yaw = yaw_of(xyzw_to_wxyz(obs["robot0_eef_quat"]))
         if self.done:
             return self._action(obs, None, self._gripper)

@@ -3,7 +3,7 @@
 robomimic App. B.1 collects its multi-human (MH) datasets from operators of three
 qualities ("better", "okay", "worse", two of each) and its proficient-human (PH) data from
 one experienced operator; less proficient operators take longer (Table 4). A profile sets
-the knobs of :class:`~manipagents.envs.demonstrators.operator.ScriptedOperator` that
+the knobs of [`ScriptedOperator`][manipagents.envs.demonstrators.operator.ScriptedOperator] that
 produce those differences: speed, action noise, aiming error, missed grasps (closing too
 early) followed by retries, and hesitation pauses whose probability grows with the number
 of failed attempts so far (so the behaviour depends on the episode's history).
@@ -26,9 +26,9 @@ class OperatorProfile:
     Attributes:
         name: profile name recorded in datasets.
         speed: largest end-effector displacement commanded per 50 ms step.
-        gain: fraction of the remaining distance commanded per step (before ``speed``).
+        gain: fraction of the remaining distance commanded per step (before `speed`).
         noise: standard deviation of the temporally correlated motion noise, as a fraction
-            of ``speed`` (scaled down near the target: fine positioning is steadier).
+            of `speed` (scaled down near the target: fine positioning is steadier).
         noise_corr: correlation of that noise between consecutive steps (0 = white).
         rotation_noise: standard deviation of the noise added to the rotation commands, in
             action units (0.5 rad per unit), with the same correlation. A stochastic RL policy
@@ -37,7 +37,7 @@ class OperatorProfile:
         early_close: probability that an attempt closes the gripper too early, above the
             object (a missed grasp, followed by a retry).
         hesitation: probability of pausing when a new phase of the task starts.
-        hesitation_growth: added to ``hesitation`` for every failed attempt so far.
+        hesitation_growth: added to `hesitation` for every failed attempt so far.
         pause: (min, max) length of a pause.
         settle: steps waited with the gripper closing before lifting.
         slowdown: speed factor applied after every failed attempt (more careful retries).
@@ -45,7 +45,7 @@ class OperatorProfile:
         toss: instead of placing the object, throw it out of the workspace (the failure
             half of the paired dataset, robomimic Sec. 4.2).
         persistent: keep retrying until the episode is cut (machine-generated data)
-            instead of giving up after ``max_attempts``.
+            instead of giving up after `max_attempts`.
         max_attempts: grasp attempts before the operator gives up.
     """
 
@@ -88,7 +88,7 @@ QUALITIES = ("better", "okay", "worse")
 
 
 def get_profile(profile: str | OperatorProfile) -> OperatorProfile:
-    """Look a profile up by name (``ph``, ``better``, ``okay``, ``worse``, ``toss``)."""
+    """Look a profile up by name (`ph`, `better`, `okay`, `worse`, `toss`)."""
     if isinstance(profile, OperatorProfile):
         return profile
     if profile not in PROFILES:
@@ -100,7 +100,7 @@ def get_profile(profile: str | OperatorProfile) -> OperatorProfile:
 
 
 def operator_style(profile: OperatorProfile, operator: int) -> OperatorProfile:
-    """Operator ``operator`` of a quality: the same profile with a personal style.
+    """Operator `operator` of a quality: the same profile with a personal style.
 
     robomimic's MH data come from two operators per quality. Each operator index gets a
     fixed, reproducible variation of speed (+-15%), approach height (+-2 cm) and
@@ -116,7 +116,7 @@ def operator_style(profile: OperatorProfile, operator: int) -> OperatorProfile:
 
 
 def mg_profile(competence: float) -> OperatorProfile:
-    """A machine-generated-like policy of the given competence in ``[0, 1]``.
+    """A machine-generated-like policy of the given competence in `[0, 1]`.
 
     robomimic's MG data are rollouts of SAC checkpoints of increasing quality, most of
     them failing (App. B.1). Low competence means fast, jerky, badly aimed motion that

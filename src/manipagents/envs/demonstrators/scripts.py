@@ -1,8 +1,8 @@
 """Task scripts: where to grasp each task's object and how to carry it to its goal.
 
-A script reads the low-dim observation dict (``object`` and proprioception, see the task
+A script reads the low-dim observation dict (`object` and proprioception, see the task
 classes for the layouts) and returns targets for the end effector; the generic
-:class:`~manipagents.envs.demonstrators.operator.ScriptedOperator` turns them into
+[`ScriptedOperator`][manipagents.envs.demonstrators.operator.ScriptedOperator] turns them into
 actions. Carry phases track the *object*: the end-effector target is the current
 end-effector position shifted by the object's remaining error, so the object, not the
 gripper, ends on the goal.
@@ -27,7 +27,7 @@ TABLE = Lift.table_height
 @dataclass(frozen=True)
 class Grasp:
     """Where to pinch: end-effector position, hand yaw, and the yaw symmetry of the grasp
-    (``period``: yaw + k * period grasps equally well; ``None``: any yaw does)."""
+    (`period`: yaw + k * period grasps equally well; `None`: any yaw does)."""
 
     pos: np.ndarray
     yaw: float
@@ -38,12 +38,12 @@ class Grasp:
 class Phase:
     """One motion of a carry sequence.
 
-    ``target(obs)`` is the end-effector position to move to; the phase is over once it is
-    within ``tolerance`` (then ``hold`` more steps are spent there). ``gripper`` is the
-    gripper command during the phase (-1 open, +1 closed). ``holding`` says whether the
-    object must stay in the hand (a drop ends the attempt). ``fast`` phases move at the
-    largest action (the throw of a toss). With ``align_xy``, the gripper does not go down
-    while it is farther than that from the target horizontally. ``yaw(obs)``, if given,
+    `target(obs)` is the end-effector position to move to; the phase is over once it is
+    within `tolerance` (then `hold` more steps are spent there). `gripper` is the
+    gripper command during the phase (-1 open, +1 closed). `holding` says whether the
+    object must stay in the hand (a drop ends the attempt). `fast` phases move at the
+    largest action (the throw of a toss). With `align_xy`, the gripper does not go down
+    while it is farther than that from the target horizontally. `yaw(obs)`, if given,
     is the hand yaw to turn to (otherwise the grasp yaw is kept).
     """
 
@@ -93,7 +93,7 @@ class TaskScript:
 
     # helpers -------------------------------------------------------------------------
     def _move_object(self, obs: Obs, goal: np.ndarray) -> np.ndarray:
-        """End-effector target that brings the tracked object to ``goal``."""
+        """End-effector target that brings the tracked object to `goal`."""
         return np.asarray(obs["robot0_eef_pos"], dtype=np.float64) + goal - self.object_pos(obs)
 
     @staticmethod

@@ -15,9 +15,9 @@ class Lift(ManipulationEnv):
     """Lift a 4 cm cube more than 4 cm above the table.
 
     Initial state: cube centre uniform in a 6 cm x 6 cm square at the table centre, with a
-    uniformly random rotation about z (robosuite's Lift ranges). ``object`` (10-D): cube
-    position (3), cube quaternion ``(x, y, z, w)`` (4), end-effector position minus cube
-    position (3; robosuite's ``gripper_to_cube_pos``). Stages (Zhu et al. App. C, block
+    uniformly random rotation about z (robosuite's Lift ranges). `object` (10-D): cube
+    position (3), cube quaternion `(x, y, z, w)` (4), end-effector position minus cube
+    position (3; robosuite's `gripper_to_cube_pos`). Stages (Zhu et al. App. C, block
     lifting): reach (grip site within 3 cm of the cube centre, 0.125), lift (success, 1.0).
     """
 

@@ -15,12 +15,12 @@ class NutAssemblySquare(ManipulationEnv):
     """Grasp the square nut by its handle and fit it over the square peg.
 
     The nut is a square ring (5 cm hole, 2 cm thick) with a 6 cm handle; the peg is a
-    2.5 cm x 2.5 cm x 10 cm post at ``(0.23, 0.10)``. Initial state: nut centre uniform in
-    ``x in [-0.115, -0.11], y in [0.11, 0.225]`` with a uniformly random rotation about z
-    (robosuite's ranges). Success (robosuite's ``on_peg``): the ring centre within 3 cm
+    2.5 cm x 2.5 cm x 10 cm post at `(0.23, 0.10)`. Initial state: nut centre uniform in
+    `x in [-0.115, -0.11], y in [0.11, 0.225]` with a uniformly random rotation about z
+    (robosuite's ranges). Success (robosuite's `on_peg`): the ring centre within 3 cm
     of the peg axis in x and y and below 5 cm above the table, i.e. around the peg.
-    ``object`` (14-D, ring-centre pose): see
-    :func:`~manipagents.envs.tasks.pick_place_can.pose_object_obs`. Stages: reach (grip
+    `object` (14-D, ring-centre pose): see
+    `pose_object_obs`. Stages: reach (grip
     site within 3 cm of the handle centre, 0.125), lift (nut 4 cm above the table, 0.25),
     place (success, 1.0).
     """

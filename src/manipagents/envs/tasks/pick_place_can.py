@@ -16,8 +16,8 @@ def pose_object_obs(
 ) -> np.ndarray:
     """14-D object observation of robomimic App. E.1 (Can, Square).
 
-    Absolute position (3) and quaternion ``(x, y, z, w)`` (4), then the object's pose in
-    the end-effector frame: position (3) and quaternion ``(x, y, z, w)`` (4).
+    Absolute position (3) and quaternion `(x, y, z, w)` (4), then the object's pose in
+    the end-effector frame: position (3) and quaternion `(x, y, z, w)` (4).
     """
     rel_pos, rel_quat = relative_pose(pos, quat, eef_pos, eef_quat)
     return np.concatenate([pos, wxyz_to_xyzw(quat), rel_pos, wxyz_to_xyzw(rel_quat)])
@@ -26,11 +26,11 @@ def pose_object_obs(
 class PickPlaceCan(ManipulationEnv):
     """Pick the can (radius 3 cm, height 12 cm) out of the source bin and put it in the target bin.
 
-    Initial state: can upright anywhere inside the source bin (centre ``(0, -0.2)``,
+    Initial state: can upright anywhere inside the source bin (centre `(0, -0.2)`,
     20 cm x 20 cm inside, the can kept 1 cm off the walls) with a uniformly random
     rotation about z. Success: the can's centre is inside the target bin's 12 cm x 12 cm
-    footprint (centre ``(0, 0.2)``) and its bottom is within 3 cm of the bin floor.
-    ``object`` (14-D): see :func:`pose_object_obs`. Stages: reach (grip site within 4 cm
+    footprint (centre `(0, 0.2)`) and its bottom is within 3 cm of the bin floor.
+    `object` (14-D): see `pose_object_obs`. Stages: reach (grip site within 4 cm
     of the can axis point at grasp height, 0.125), lift (can bottom 4 cm above the table,
     0.25), place (success, 1.0).
     """

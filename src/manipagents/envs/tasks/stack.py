@@ -17,8 +17,8 @@ class Stack(ManipulationEnv):
     Initial state: both cube centres uniform in a 16 cm x 16 cm square at the table
     centre, at least 10 cm apart, each with a uniformly random rotation about z (robosuite's
     Stack ranges). Success: A touches B, A's centre is above B's top face, and the gripper
-    no longer holds A. ``object`` (23-D, robosuite's Stack layout): A position (3) and
-    quaternion ``(x, y, z, w)`` (4), B position (3) and quaternion (4), end-effector minus A
+    no longer holds A. `object` (23-D, robosuite's Stack layout): A position (3) and
+    quaternion `(x, y, z, w)` (4), B position (3) and quaternion (4), end-effector minus A
     position (3), end-effector minus B position (3), B minus A position (3). Stages (Zhu et
     al. App. C, block stacking): reach A (0.125), lift A (0.25), stack (success, 1.0).
     """

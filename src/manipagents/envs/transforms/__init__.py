@@ -1,16 +1,16 @@
 """Environment transforms for robustness (robomimic App. E.3; Zhu et al. 2018, App. B).
 
-* :class:`RandomCrop` — pixel-shift randomisation, centre crop in eval mode; also a
+* `RandomCrop` — pixel-shift randomisation, centre crop in eval mode; also a
   replay-buffer transform.
-* :class:`FrameDelay` — observations held for ``period`` steps (sample-and-hold).
-* :class:`ActionDropping` — with probability ``p`` the last executed action is repeated.
-* :class:`ObservationNoise` — Gaussian noise on low-dim keys, integer noise on pixels.
-* :class:`DomainRandomization` — per-episode colours, lights, cameras and dynamics of
+* `FrameDelay` — observations held for `period` steps (sample-and-hold).
+* `ActionDropping` — with probability `p` the last executed action is repeated.
+* `ObservationNoise` — Gaussian noise on low-dim keys, integer noise on pixels.
+* `DomainRandomization` — per-episode colours, lights, cameras and dynamics of
   MuJoCo tasks (a gymnasium wrapper, run inside each sub-env).
 
 The TorchRL transforms keep all their state in the TensorDict (see
-:mod:`manipagents.envs.transforms._random`), so they work the same on single envs,
-``SerialEnv``/``ParallelEnv`` and collectors.
+[`manipagents.envs.transforms._random`][manipagents.envs.transforms._random]), so they work the same on single envs,
+`SerialEnv`/`ParallelEnv` and collectors.
 """
 
 from manipagents.envs.transforms.action_dropping import ActionDropping

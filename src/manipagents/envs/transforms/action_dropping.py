@@ -13,23 +13,23 @@ __all__ = ["ActionDropping"]
 
 
 class ActionDropping(RandomTransform):
-    """Execute each policy action with probability ``1 - p``, else repeat the last executed one.
+    """Execute each policy action with probability `1 - p`, else repeat the last executed one.
 
     Zhu et al. (2018), App. B.A: "each action emitted by the agent has a 50% chance
     of being executed immediately in which case the action is flagged as the last
     executed action. If the current action is not executed, the last executed
-    action will then be executed." With ``d_t ~ Bernoulli(p)`` drawn independently
+    action will then be executed." With `d_t ~ Bernoulli(p)` drawn independently
     per sub-environment and step,
 
-    ``executed_t = last_t if d_t else action_t``,  ``last_{t+1} = executed_t``.
+    `executed_t = last_t if d_t else action_t`,  `last_{t+1} = executed_t`.
 
     The first step after a reset has no executed action yet: it always executes
-    the policy action (``d_0 = False``), which then becomes the last executed one.
+    the policy action (`d_0 = False`), which then becomes the last executed one.
 
-    The policy's action stays under ``action_key``; the action that reached the
-    env is recorded under ``("next", executed_key)`` and whether the policy action
-    was dropped under ``("next", dropped_key)`` (``bool [*batch, 1]``). After
-    ``step_mdp`` the root ``executed_key`` is the last executed action, i.e. the
+    The policy's action stays under `action_key`; the action that reached the
+    env is recorded under `("next", executed_key)` and whether the policy action
+    was dropped under `("next", dropped_key)` (`bool [*batch, 1]`). After
+    `step_mdp` the root `executed_key` is the last executed action, i.e. the
     transform's state, next to the new policy action. Actions are handled in the
     action space seen at the transform's place in the chain (the policy's own when
     no action transform comes after it).
@@ -40,7 +40,7 @@ class ActionDropping(RandomTransform):
         executed_key: where the executed action is recorded.
         dropped_key: where the drop flag is recorded.
         state_key: namespace of the stream state and first-step flag.
-        seed: seeds the generator of the per-episode streams; ``None`` uses torch's global one.
+        seed: seeds the generator of the per-episode streams; `None` uses torch's global one.
 
     Examples:
         >>> dropping = ActionDropping(p=0.5)
@@ -71,7 +71,7 @@ class ActionDropping(RandomTransform):
         """Replace the action sent to the env by the last executed one where it is dropped.
 
         Works on TorchRL's shallow copy of the step input: the executed action and the
-        drop flag are also stashed there for :meth:`_step`, the caller's data is untouched.
+        drop flag are also stashed there for `_step`, the caller's data is untouched.
         """
         action = tensordict.get(self.action_key)
         u, _ = uniform(tensordict.get(self.rng_key), 1)

@@ -4,20 +4,20 @@ Zhu et al. vary, per episode and uniformly within preset ranges, the shade of th
 arm, the colour of the table top, the position and direction of the light, the
 camera pose, the arm dynamics (friction, damping, armature, actuator gains) and
 the properties of the object (colour, mass, size, friction). The paper gives no
-numbers; the defaults of :class:`DomainRandomizationConfig` are moderate ranges
+numbers; the defaults of `DomainRandomizationConfig` are moderate ranges
 of our own.
 
-Design: the MuJoCo model lives in the simulator process (a ``ParallelEnv`` worker),
+Design: the MuJoCo model lives in the simulator process (a `ParallelEnv` worker),
 not in the TensorDict, so the randomisation runs next to the model, changing it
 *before* each reset so that the first observation of an episode is already
 randomised:
 
-* :class:`DomainRandomizer` does the work on a ``mujoco.MjModel`` with its own
-  seeded generator; an env calls :meth:`~DomainRandomizer.randomize` before
-  resetting and :meth:`~DomainRandomizer.seed` from its seeding method;
-* :class:`DomainRandomization` is the gymnasium wrapper doing exactly that for any
-  env exposing ``unwrapped.model``/``unwrapped.data`` (seeded by ``reset(seed=...)``,
-  which TorchRL's ``GymEnv.set_seed`` calls). Build it inside each sub-env's
+* `DomainRandomizer` does the work on a `mujoco.MjModel` with its own
+  seeded generator; an env calls `randomize` before
+  resetting and `seed` from its seeding method;
+* `DomainRandomization` is the gymnasium wrapper doing exactly that for any
+  env exposing `unwrapped.model`/`unwrapped.data` (seeded by `reset(seed=...)`,
+  which TorchRL's `GymEnv.set_seed` calls). Build it inside each sub-env's
   constructor so that it runs in the worker that owns the model.
 """
 
@@ -34,16 +34,16 @@ __all__ = ["DomainRandomization", "DomainRandomizationConfig", "DomainRandomizer
 
 Range = tuple[float, float]
 _DEFAULT_RGBA = np.array([0.5, 0.5, 0.5, 1.0], dtype=np.float32)
-_SEED_SALT = 0x5EED_D0A1  # decorrelates this stream from the wrapped env's own ``np_random``
+_SEED_SALT = 0x5EED_D0A1  # decorrelates this stream from the wrapped env's own `np_random`
 
 
 @dataclass(frozen=True)
 class DomainRandomizationConfig:
-    """What to randomise and how much; ``None`` leaves a factor at its nominal value.
+    """What to randomise and how much; `None` leaves a factor at its nominal value.
 
     Colour and pose entries are half-widths of uniform additive jitter; dynamics
-    entries ``(low, high)`` bound a uniform multiplicative scale of the nominal value.
-    Parts of the model are found by name (regular expressions, ``re.search``).
+    entries `(low, high)` bound a uniform multiplicative scale of the nominal value.
+    Parts of the model are found by name (regular expressions, `re.search`).
 
     Attributes:
         table_rgb: per-channel jitter of the table colour (one draw for all table geoms).
@@ -57,14 +57,14 @@ class DomainRandomizationConfig:
         friction: scale of the sliding friction of every robot and object geom.
         damping, armature: scales of every robot joint's damping and armature
             (free joints excluded).
-        actuator_gain: scale of every actuator's gain (``gainprm[0]`` and the
-            ``biasprm[1:3]`` feedback terms together, so position servos stay servos).
+        actuator_gain: scale of every actuator's gain (`gainprm[0]` and the
+            `biasprm[1:3]` feedback terms together, so position servos stay servos).
         object_mass: scale of each object's mass (and inertia).
         object_size: scale of each object's geoms (sizes, offsets, bounds; inertia
             follows). Primitive geoms only.
         table_geoms: geoms coloured as the table.
         robot_bodies: bodies that start the robot's subtrees.
-        object_bodies: object bodies; ``None`` means every body with a free joint
+        object_bodies: object bodies; `None` means every body with a free joint
             outside the robot.
         cameras: cameras whose pose is jittered.
     """
@@ -114,16 +114,16 @@ def _names(model: mujoco.MjModel, obj: mujoco.mjtObj, count: int) -> list[str]:
 
 
 class DomainRandomizer:
-    """Apply a :class:`DomainRandomizationConfig` to a MuJoCo model, always from the nominal values.
+    """Apply a `DomainRandomizationConfig` to a MuJoCo model, always from the nominal values.
 
-    The nominal values are copied at construction; :meth:`randomize` restores them
+    The nominal values are copied at construction; `randomize` restores them
     and applies a fresh sample, so variations never compound across episodes.
 
     Args:
-        model: the task's ``mujoco.MjModel`` (modified in place).
-        data: its ``mujoco.MjData``, used to recompute the model's derived constants.
+        model: the task's `mujoco.MjModel` (modified in place).
+        data: its `mujoco.MjData`, used to recompute the model's derived constants.
         config: ranges and name patterns.
-        seed: seed of the randomiser's generator (see :meth:`seed`).
+        seed: seed of the randomiser's generator (see `seed`).
 
     Examples:
         >>> import mujoco
@@ -176,7 +176,7 @@ class DomainRandomizer:
         self._nominal_colour = rgba
 
     def seed(self, seed: int | None) -> None:
-        """Restart the generator; ``None`` seeds it from fresh OS entropy."""
+        """Restart the generator; `None` seeds it from fresh OS entropy."""
         self._rng = np.random.default_rng(None if seed is None else [seed, _SEED_SALT])
 
     def _find_parts(self) -> None:
@@ -230,7 +230,7 @@ class DomainRandomizer:
                     )
 
     def restore(self) -> None:
-        """Put every randomised field back to its nominal value (overwrites ``data``, like a reset)."""
+        """Put every randomised field back to its nominal value (overwrites `data`, like a reset)."""
         self._write_nominal()
         mujoco.mj_setConst(self.model, self.data)
 
@@ -242,7 +242,7 @@ class DomainRandomizer:
         """Apply a fresh sample to the nominal model and return the sampled factors.
 
         Call it before resetting the env: recomputing the model's derived constants
-        (``mujoco.mj_setConst``) overwrites ``data``.
+        (`mujoco.mj_setConst`) overwrites `data`.
         """
         self._write_nominal()
         model, config, nominal, rng = self.model, self.config, self._nominal, self._rng
@@ -318,14 +318,14 @@ class DomainRandomizer:
 
 
 class DomainRandomization(gym.Wrapper):
-    """Gymnasium wrapper that re-samples a :class:`DomainRandomizer` before every reset.
+    """Gymnasium wrapper that re-samples a `DomainRandomizer` before every reset.
 
-    The wrapped env must expose ``unwrapped.model`` (``mujoco.MjModel``) and
-    ``unwrapped.data`` (``mujoco.MjData``), as our tasks
-    (:class:`~manipagents.envs.base.ManipulationEnv`) do. ``reset(seed=s)`` seeds the
-    randomisation stream (derived from ``s``, independent of the env's own
-    ``np_random``); later resets continue it. The sampled factors are returned in
-    ``info["domain_randomization"]``.
+    The wrapped env must expose `unwrapped.model` (`mujoco.MjModel`) and
+    `unwrapped.data` (`mujoco.MjData`), as our tasks
+    ([`ManipulationEnv`][manipagents.envs.base.ManipulationEnv]) do. `reset(seed=s)` seeds the
+    randomisation stream (derived from `s`, independent of the env's own
+    `np_random`); later resets continue it. The sampled factors are returned in
+    `info["domain_randomization"]`.
 
     Examples:
         >>> from manipagents.envs import Lift

@@ -15,28 +15,28 @@ __all__ = ["FrameDelay"]
 
 
 class FrameDelay(RandomTransform):
-    """Refresh each observation key only every ``period`` env steps and hold it in between.
+    """Refresh each observation key only every `period` env steps and hold it in between.
 
     Zhu et al. (2018), App. B observe pixels at 5 Hz and proprioception at 10 Hz
-    under a 20 Hz controller: ``FrameDelay({image_key: 4, proprio_key: 2})``. With
-    phase ``r`` the value of ``key`` emitted at step ``t`` of an episode is the
-    environment's value at step ``s(t) = max{s ≤ t : s = 0 or (s + r) mod period = 0}``:
-    the reset observation is always fresh, then the key refreshes every ``period``
-    steps. ``r = 0`` unless ``random_phase=True``, which draws ``r ~ U{0..period-1}``
+    under a 20 Hz controller: `FrameDelay({image_key: 4, proprio_key: 2})`. With
+    phase `r` the value of `key` emitted at step `t` of an episode is the
+    environment's value at step `s(t) = max{s ≤ t : s = 0 or (s + r) mod period = 0}`:
+    the reset observation is always fresh, then the key refreshes every `period`
+    steps. `r = 0` unless `random_phase=True`, which draws `r ~ U{0..period-1}`
     per key, per sub-environment and per episode.
 
     The transform keeps, in the TensorDict, a countdown to the next refresh per key
-    (``(*state_key, "countdown")``, ``int64 [*batch, n_keys]``) and its own copy of
-    each held value under ``(*state_key, *key)``, so any transform placed after it
+    (`(*state_key, "countdown")`, `int64 [*batch, n_keys]`) and its own copy of
+    each held value under `(*state_key, *key)`, so any transform placed after it
     (crops, noise) sees the held raw value and not its own earlier output. Those
-    copies are part of every collected step: exclude ``state_key`` before storing
+    copies are part of every collected step: exclude `state_key` before storing
     rollouts if memory matters.
 
     Args:
-        periods: ``{observation key: period in env steps}`` (``period >= 1``; 1 = no hold).
+        periods: `{observation key: period in env steps}` (`period >= 1`; 1 = no hold).
         random_phase: draw a random phase per key, sub-environment and episode.
         state_key: namespace of the countdowns and held copies.
-        seed: seeds the generator of the random phases; ``None`` uses torch's global one.
+        seed: seeds the generator of the random phases; `None` uses torch's global one.
 
     Examples:
         >>> from torchrl.envs import TransformedEnv

@@ -18,13 +18,13 @@ __all__ = ["ObservationNoise"]
 class ObservationNoise(RandomTransform):
     """Add Gaussian noise to low-dimensional observations and integer noise to pixels.
 
-    Zhu et al. (2018), App. B: proprioceptive features get ``x + ε``,
-    ``ε ~ N(0, std²)`` with ``std = 0.01``; every pixel channel of a uint8 image
-    gets ``clip(x + k, 0, 255)`` with ``k ~ U{-pixel_noise..pixel_noise}`` (``±5``),
+    Zhu et al. (2018), App. B: proprioceptive features get `x + ε`,
+    `ε ~ N(0, std²)` with `std = 0.01`; every pixel channel of a uint8 image
+    gets `clip(x + k, 0, 255)` with `k ~ U{-pixel_noise..pixel_noise}` (`±5`),
     independently per element, per sub-environment and per step (reset
     observations included). Gaussian samples use the Box-Muller transform of the
-    TensorDict stream (see :mod:`manipagents.envs.transforms._random`). Used as a
-    replay-buffer transform (``forward``), the noise is drawn from the transform's
+    TensorDict stream (see [`manipagents.envs.transforms._random`][manipagents.envs.transforms._random]). Used as a
+    replay-buffer transform (`forward`), the noise is drawn from the transform's
     generator instead. It has no evaluation switch: leave it out of evaluation envs
     that should see clean observations.
 
@@ -32,9 +32,9 @@ class ObservationNoise(RandomTransform):
         gaussian_keys: floating-point observation keys that get Gaussian noise.
         std: standard deviation of the Gaussian noise.
         pixel_keys: uint8 image keys that get integer noise.
-        pixel_noise: half-width ``k`` of the integer noise ``U{-k..k}``.
+        pixel_noise: half-width `k` of the integer noise `U{-k..k}`.
         state_key: namespace of the stream state in the TensorDict.
-        seed: seeds the transform's generator; ``None`` uses torch's global one.
+        seed: seeds the transform's generator; `None` uses torch's global one.
 
     Examples:
         >>> import torch
@@ -71,7 +71,7 @@ class ObservationNoise(RandomTransform):
         self.pixel_noise = int(pixel_noise)
 
     def _perturb(self, key: NestedKey, value: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """Noisy ``value``; ``u`` holds uniforms shaped ``value`` (pixels) or ``[2, *value.shape]``."""
+        """Noisy `value`; `u` holds uniforms shaped `value` (pixels) or `[2, *value.shape]`."""
         if key in self.pixel_keys:
             if value.dtype != torch.uint8:
                 raise TypeError(f"ObservationNoise: pixel key {key!r} must be uint8, got {value.dtype}.")
@@ -99,7 +99,7 @@ class ObservationNoise(RandomTransform):
         return values
 
     def _perturb_from_stream(self, state: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
-        """Add noise to ``tensordict`` from the streams; returns the advanced states."""
+        """Add noise to `tensordict` from the streams; returns the advanced states."""
         batch = tensordict.batch_size
         for key, value in self._values(tensordict).items():
             event = value.shape[len(batch) :]

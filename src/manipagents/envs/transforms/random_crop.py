@@ -24,12 +24,12 @@ def crop_images(
     """Crop every image of a batch at its own offset.
 
     Args:
-        images: ``[*batch, H, W, C]`` (``channels_last``) or ``[*batch, C, H, W]``.
-        top, left: integer offsets of shape ``[*batch]`` (or broadcastable to it).
-        size: ``(h, w)`` of the crops.
+        images: `[*batch, H, W, C]` (`channels_last`) or `[*batch, C, H, W]`.
+        top, left: integer offsets of shape `[*batch]` (or broadcastable to it).
+        size: `(h, w)` of the crops.
 
     Returns:
-        ``[*batch, h, w, C]`` (or ``[*batch, C, h, w]``) crops, same dtype.
+        `[*batch, h, w, C]` (or `[*batch, C, h, w]`) crops, same dtype.
     """
     h, w = size
     batch = images.shape[:-3]
@@ -50,31 +50,31 @@ def crop_images(
 class RandomCrop(RandomTransform):
     """Crop image observations at a random offset (training) or at the centre (evaluation).
 
-    Pixel-shift randomisation of robomimic (App. E.3): from an ``H×W`` image take a
-    random ``h×w`` crop, with ``(H, W) → (h, w)`` = 84→76, 120→108, 240→216. While
-    ``random`` is true the offsets ``top ~ U{0..H-h}`` and ``left ~ U{0..W-w}`` are
+    Pixel-shift randomisation of robomimic (App. E.3): from an `H×W` image take a
+    random `h×w` crop, with `(H, W) → (h, w)` = 84→76, 120→108, 240→216. While
+    `random` is true the offsets `top ~ U{0..H-h}` and `left ~ U{0..W-w}` are
     drawn independently per image key, per sub-environment and per step; with
-    ``random=False`` (evaluation) every crop is the centre crop ``top = (H-h)//2``,
-    ``left = (W-w)//2``, so a policy trained on random crops is evaluated on images
-    of the same size without them. (The flag is not the module's ``training``
-    attribute: TorchRL switches every transform it attaches to an env to ``eval()``.)
+    `random=False` (evaluation) every crop is the centre crop `top = (H-h)//2`,
+    `left = (W-w)//2`, so a policy trained on random crops is evaluated on images
+    of the same size without them. (The flag is not the module's `training`
+    attribute: TorchRL switches every transform it attaches to an env to `eval()`.)
 
     In an env the offsets come from a stream kept in the TensorDict (see
-    :mod:`manipagents.envs.transforms._random`); as a replay-buffer transform
-    (``forward``) every leading index of the sampled batch, e.g. each sample and
-    step of a ``[B, T]`` batch, gets its own offsets from the transform's generator.
+    [`manipagents.envs.transforms._random`][manipagents.envs.transforms._random]); as a replay-buffer transform
+    (`forward`) every leading index of the sampled batch, e.g. each sample and
+    step of a `[B, T]` batch, gets its own offsets from the transform's generator.
 
     Args:
-        in_keys: image keys, uint8 ``[..., H, W, C]`` (``channels_last``) or
-            ``[..., C, H, W]``.
-        size: crop size ``h`` (square) or ``(h, w)``.
-        out_keys: where the crops are written; defaults to ``in_keys``.
+        in_keys: image keys, uint8 `[..., H, W, C]` (`channels_last`) or
+            `[..., C, H, W]`.
+        size: crop size `h` (square) or `(h, w)`.
+        out_keys: where the crops are written; defaults to `in_keys`.
         random: random crops (training) or centre crops (evaluation); can be changed
-            later through the ``random`` attribute.
+            later through the `random` attribute.
         channels_last: image layout.
         state_key: namespace of the stream state in the TensorDict.
         seed: seeds the transform's generator (stream states at reset,
-            replay-buffer offsets); ``None`` uses torch's global generator.
+            replay-buffer offsets); `None` uses torch's global generator.
 
     Examples:
         >>> import torch
@@ -109,7 +109,7 @@ class RandomCrop(RandomTransform):
         self.channels_last = channels_last
 
     def _image_hw(self, shape: torch.Size, key: NestedKey) -> tuple[int, int]:
-        """``(H, W)`` of images of ``shape``, checked against the crop size."""
+        """`(H, W)` of images of `shape`, checked against the crop size."""
         if len(shape) < 3:
             raise ValueError(
                 f"RandomCrop: {key!r} has shape {tuple(shape)}, expected [..., H, W, C] or [..., C, H, W]."
@@ -122,7 +122,7 @@ class RandomCrop(RandomTransform):
         return height, width
 
     def _crop(self, images: torch.Tensor, key: NestedKey, u: torch.Tensor | None) -> torch.Tensor:
-        """Crop ``images``; ``u`` holds two uniforms per image (``None``: centre crop)."""
+        """Crop `images`; `u` holds two uniforms per image (`None`: centre crop)."""
         height, width = self._image_hw(images.shape, key)
         h, w = self.size
         if u is None:
@@ -134,7 +134,7 @@ class RandomCrop(RandomTransform):
         return crop_images(images, top, left, self.size, self.channels_last)
 
     def _crop_all(self, tensordict: TensorDictBase, offsets: Sequence[torch.Tensor] | None) -> TensorDictBase:
-        """Crop every in_key; ``offsets[i]``: ``[*batch, 2]`` uniforms for key ``i`` (``None``: centre)."""
+        """Crop every in_key; `offsets[i]`: `[*batch, 2]` uniforms for key `i` (`None`: centre)."""
         for i, (in_key, out_key) in enumerate(zip(self.in_keys, self.out_keys)):
             images = tensordict.get(in_key, None)
             if images is None:
@@ -143,7 +143,7 @@ class RandomCrop(RandomTransform):
         return tensordict
 
     def _crop_from_stream(self, state: torch.Tensor, tensordict: TensorDictBase) -> torch.Tensor:
-        """Crop ``tensordict``'s images with offsets from the streams; returns the advanced states."""
+        """Crop `tensordict`'s images with offsets from the streams; returns the advanced states."""
         if not self.random:
             self._crop_all(tensordict, None)
             return state
