@@ -196,14 +196,14 @@ def _configure_cql(config, ours) -> None:
     algo.optim_params.actor.learning_rate.initial = ours.actor_lr
     algo.discount, algo.n_step, algo.target_tau = ours.gamma, ours.n_step, ours.tau
     algo.actor.bc_start_steps = ours.bc_start_steps
-    algo.actor.target_entropy = "default" if ours.target_entropy is None else ours.target_entropy
+    algo.actor.target_entropy = "default" if ours.target_entropy == "auto" else ours.target_entropy
     algo.actor.layer_dims = tuple(ours.actor_dims)
     algo.actor.max_gradient_norm = algo.critic.max_gradient_norm = ours.max_grad_norm
     algo.critic.layer_dims = tuple(ours.critic_dims)
     algo.critic.ensemble.n = ours.num_critics
     algo.critic.num_random_actions = ours.num_random
     algo.critic.deterministic_backup = ours.deterministic_backup
-    algo.critic.target_q_gap = ours.lagrange_threshold  # None: fixed cql_weight
+    algo.critic.target_q_gap = ours.lagrange_threshold  # None or negative: fixed cql_weight
     algo.critic.cql_weight = ours.cql_weight
 
 

@@ -212,7 +212,7 @@ def test_fixed_weight_variant_without_lagrange(monkeypatch):
 
 
 def test_alpha_prime_gradient_sign_and_magnitude(monkeypatch):
-    for threshold in (-3.0, 50.0):
+    for threshold in (0.0, 50.0):  # the term (about 2.6) above and below; 0 still runs the dual
         loss, head, _ = make_loss(WITH_ACTION, lagrange_threshold=threshold)
         with torch.no_grad():
             loss.log_alpha_prime.fill_(math.log(2.0))
@@ -225,6 +225,57 @@ def test_alpha_prime_gradient_sign_and_magnitude(monkeypatch):
         torch.testing.assert_close(loss.log_alpha_prime.grad, expected)
         # descent raises alpha' while the term exceeds the threshold and lowers it below
         assert (loss.log_alpha_prime.grad < 0) == bool(terms.mean() > threshold)
+
+
+def test_negative_lagrange_threshold_switches_the_dual_off_as_robomimic(monkeypatch):
+    """robomimic 0.3.0 tunes the conservative weight only for `target_q_gap >= 0`; below it uses the fixed
+    `cql_weight` with a zero gap, as `lagrange_threshold=None` does here."""
+    loss, head, _ = make_loss(WITH_ACTION, lagrange_threshold=-2.0, cql_weight=4.0)
+    assert not loss.with_lagrange and "loss_alpha_prime" not in loss.out_keys
+    assert not [name for name, _ in loss.named_parameters() if "alpha_prime" in name]
+    proposals, log_densities = fixed_proposals(monkeypatch, loss)
+    data = make_batch()
+    out = loss(data)
+    assert "loss_alpha_prime" not in out.keys()
+    torch.testing.assert_close(out["alpha_prime"], torch.tensor(4.0))
+    torch.testing.assert_close(out["loss_qvalue"], paper_equation(data, proposals, log_densities, head, 0.0, 4.0)[0])
+
+
+@pytest.mark.parametrize("alpha_init", [1.0, 0.2])
+def test_target_entropy_none_keeps_alpha_fixed_as_robomimic(monkeypatch, alpha_init):
+    """robomimic 0.3.0 tunes the entropy weight only when `target_entropy` is not None; otherwise alpha stays
+    exp(0) = 1 in the actor loss and in the non-deterministic backup. Here it stays at `alpha_init`."""
+    loss, head, _ = make_loss(WITH_ACTION, target_entropy=None, alpha_init=alpha_init, deterministic_backup=False)
+    assert not loss.automatic_entropy_tuning and "loss_alpha" not in loss.out_keys
+    assert all(p is not loss.log_alpha for p in loss.parameters()) and "log_alpha" in loss.state_dict()
+    proposals, log_densities = fixed_proposals(monkeypatch, loss)
+    data = make_batch()
+    out = loss(data)
+    assert "loss_alpha" not in out.keys()
+    torch.testing.assert_close(out["alpha"], torch.tensor(alpha_init))
+    s = data[OBS]
+    min_q = torch.stack([q_value(w, b, s, head.loc_of(s)) for w, b in WITH_ACTION]).min(0).values
+    torch.testing.assert_close(out["loss_actor"], (alpha_init * head.density_of(s) - min_q).mean())
+    expected, _, y = paper_equation(data, proposals, log_densities, head, 5.0, 1.0, alpha_init, deterministic=False)
+    torch.testing.assert_close(out["q_target"], y.mean())
+    torch.testing.assert_close(out["loss_qvalue"], expected)
+    # a step over every parameter leaves alpha where it was
+    optimizer = torch.optim.Adam(loss.parameters(), lr=0.1)
+    sum(out[k] for k in out.keys() if k.startswith("loss_")).backward()
+    optimizer.step()
+    torch.testing.assert_close(loss.log_alpha.exp(), torch.tensor(alpha_init))
+
+
+def test_target_entropy_auto_tunes_alpha_and_a_number_sets_the_target():
+    data = make_batch()
+    for target_entropy, h_target in (("auto", -A), (-0.5, -0.5)):
+        loss, head, _ = make_loss(WITH_ACTION, target_entropy=target_entropy)
+        assert loss.automatic_entropy_tuning and any(p is loss.log_alpha for p in loss.parameters())
+        out = loss(data)
+        out["loss_alpha"].backward()
+        torch.testing.assert_close(loss.log_alpha.grad, -(head.density_of(data[OBS]) + h_target).mean())
+    with pytest.raises(ValueError, match="target_entropy must be 'auto', a number or None"):
+        make_loss(target_entropy="default")
 
 
 def test_alpha_prime_is_clamped():

@@ -243,7 +243,9 @@ class CQLLoss(LossModule):
         return self.min_q_weight * (logsumexp.flatten(1).mean(1) - q_data.flatten(1).mean(1))
 
     def target_entropy_value(self, action_dim: int) -> float:
-        """`H_target`: `-|A|` for `target_entropy="auto"`."""
+        """`H_target`: `-|A|` for `target_entropy="auto"` (entropy tuning only)."""
+        if not self.automatic_entropy_tuning:
+            raise RuntimeError("target_entropy=None: alpha is fixed, there is no entropy target")
         return -float(action_dim) if self.target_entropy == "auto" else float(self.target_entropy)
 
     def actor_loss(
@@ -311,7 +313,7 @@ class CQLLoss(LossModule):
 
     @property
     def threshold(self) -> float:
-        """`tau` of the Lagrange dual (0 without it)."""
+        """`tau` of the Lagrange dual (0 without it, as robomimic's `target_q_gap`)."""
         return self.lagrange_threshold if self.with_lagrange else 0.0
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

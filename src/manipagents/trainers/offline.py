@@ -143,6 +143,7 @@ class OfflineTrainer:
         self.run_dir = run_dir
         self.logger = logger or RunLogger(None)
         self.context = context
+        self.model = context.data_parallel(parts.loss)
         self.device = torch.device(device)
         self.callbacks = list(callbacks)
         self.selection = PolicySelection()
@@ -205,25 +206,33 @@ class OfflineTrainer:
     def optimize(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient step of every optimiser on `batch`; returns the detached loss entries.
 
-        Each optimiser group's terms are back-propagated into that group's parameters
-        only; gradients are averaged across ranks before the steps; target networks are
-        updated after them.
+        Target networks are updated after the optimiser steps.
         """
-        out = self.parts.loss(batch)
-        groups = self.parts.optimizers
-        for group in groups:
-            group.optimizer.zero_grad(set_to_none=True)
-        for index, group in enumerate(groups):
-            total = sum(out.get(key) for key in group.loss_keys)
-            torch.autograd.backward(total, inputs=group.parameters, retain_graph=index < len(groups) - 1)
-        for group in groups:
-            self.context.all_reduce_gradients(group.parameters)
+        out = self.backward(batch)
+        for group in self.parts.optimizers:
             if group.max_grad_norm is not None:
                 torch.nn.utils.clip_grad_norm_(group.parameters, group.max_grad_norm)
             group.optimizer.step()
         for updater in self.parts.updaters:
             updater.step()
         return out.detach()
+
+    def backward(self, batch: TensorDictBase) -> TensorDictBase:
+        """The loss on `batch` and one backward pass of the sum of every group's terms.
+
+        Every loss isolates its terms (a term that reads another network reads it
+        detached or through its target copy), so `d(sum_g L_g)/d theta_g = dL_g/d theta_g`:
+        one backward gives each optimiser group exactly the gradient of its own terms.
+        In a data-parallel run the gradients are averaged across ranks during this
+        backward, `g = (1/W) sum_r g_r`.
+        """
+        out = self.model(batch)
+        groups = self.parts.optimizers
+        for group in groups:
+            group.optimizer.zero_grad(set_to_none=True)
+        total = sum(out.get(key) for group in groups for key in group.loss_keys)
+        total.backward()
+        return out
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
@@ -605,16 +614,32 @@ def _with_dataset_env(config: TrainConfig, source: Any) -> TrainConfig:
     return apply_overrides(config, [f"env={name}"]) if name else config
 
 
+def _load_source_once_per_machine(config: TrainConfig, context: DistributedContext) -> Any:
+    """The dataset, converted into the cache by local rank 0 before the other ranks on its
+    machine open the cached copy (so no two processes convert it at once)."""
+    if context.local_rank == 0:
+        source = _load_source(config)
+    context.barrier()
+    return source if context.local_rank == 0 else _load_source(config)
+
+
+def _shared_result(result: TrainResult, context: DistributedContext) -> TrainResult:
+    """`result` with rank 0's run folder on every rank, returned once rank 0 has finished
+    its final evaluations and written its report (the gather waits for it)."""
+    run_dir = context.all_gather_object(result.run_dir)[0]
+    return TrainResult(run_dir, result.selection, result.history)
+
+
 def _replicated_parts(
     config: TrainConfig, spec: DataSpec, source: Any, device: torch.device, context: DistributedContext, *, init_weights: bool
 ) -> AlgorithmParts:
     """The parts built under the run's seed (`train.init_weights` loaded when `init_weights`),
-    rank 0's weights copied to every rank, then each rank's RNGs seeded apart."""
+    then each rank's RNGs seeded apart (the trainer's data-parallel wrapper copies rank 0's
+    weights to every rank)."""
     seed_everything(config.seed)
     parts = build_parts(config, spec, source, device)
     if init_weights and config.train.init_weights is not None:
         parts.loss.load_state_dict(load_checkpoint(config.train.init_weights, device)["model"])
-    context.broadcast_module(parts.loss)
     seed_everything(derive_seed(config.seed, 0, context.rank))
     return parts
 
@@ -696,7 +721,7 @@ def train(
     `manipagents.trainers.distributed`).
     """
     context, device = _training_device(config)
-    source = source if source is not None else _load_source(config)
+    source = source if source is not None else _load_source_once_per_machine(config, context)
     config = _with_dataset_env(config, source)
     spec = data_spec(source, observation_keys(config, source))
     parts = _replicated_parts(config, spec, source, device, context, init_weights=checkpoint is None)
@@ -723,10 +748,10 @@ def train(
     if checkpoint is not None:
         trainer.load_state_dict(checkpoint)
     try:
-        return trainer.fit()
+        result = trainer.fit()
     finally:
         trainer.close()
-        context.shutdown()
+    return _shared_result(result, context)
 
 
 def resume(

@@ -44,7 +44,9 @@ class BCQConfig:
         vae_kl_weight / vae_dims / vae_latent_dim / vae_prior: the VAE sampler
             (KL weight, encoder/decoder/prior hidden sizes, latent size 14, `"normal"`
             or observation-conditioned `"gmm"` prior).
-        gmm_num_modes: modes of the GMM sampler.
+        gmm_dims / gmm_num_modes: the GMM sampler's MLP hidden sizes and modes (robomimic
+            `action_sampler.actor_layer_dims` and `action_sampler.gmm.num_modes`: BC's actor,
+            (1024, 1024) and 5, Table 19); `vae_dims` sizes the VAE sampler only.
         tau: target-network soft-update rate.
         num_action_samples: sampler draws per next state in the target (training).
         num_eval_action_samples: candidates of the argmax-Q rollout policy.
@@ -69,6 +71,7 @@ class BCQConfig:
     vae_dims: tuple[int, ...] = (300, 400)
     vae_latent_dim: int = 14
     vae_prior: Literal["normal", "gmm"] = "normal"
+    gmm_dims: tuple[int, ...] = (1024, 1024)
     gmm_num_modes: int = 5
     tau: float = 5e-4
     num_action_samples: int = 10
@@ -96,7 +99,7 @@ def _action_sampler(algo: BCQConfig, spec: DataSpec, encoder: dict[str, Any]):
             output_squash="tanh",
             **encoder,
         )
-    actor = make_actor(shapes, spec.action_dim, head="gmm", mlp_dims=algo.vae_dims, num_modes=algo.gmm_num_modes, encoder_kwargs=encoder)
+    actor = make_actor(shapes, spec.action_dim, head="gmm", mlp_dims=algo.gmm_dims, num_modes=algo.gmm_num_modes, encoder_kwargs=encoder)
     return PolicySampler(actor)
 
 

@@ -12,7 +12,7 @@ multiplier, one Adam each; the actor's mean at rollout.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 from torchrl.objectives import SoftUpdate
 
@@ -35,10 +35,13 @@ class CQLConfig:
         num_critics: critics in the ensemble.
         deterministic_backup: drop the entropy term from the target.
         bc_start_steps: gradient steps with the BC actor objective first.
-        lagrange_threshold: tau of the Lagrange variant (None: fixed `cql_weight`).
+        lagrange_threshold: tau of the Lagrange variant (None or negative: no dual, the fixed
+            `cql_weight`, as robomimic's `target_q_gap`).
         cql_weight: the conservative weight without Lagrange.
         num_random: actions per proposal distribution in the log-sum-exp (3x in total).
-        target_entropy: entropy target (None: `-|A|`).
+        target_entropy: entropy target of the tuned weight alpha: `"auto"` for `-|A|`
+            (robomimic's `"default"`), a number, or None for a fixed alpha = 1 (robomimic's
+            `None`: no entropy tuning).
         tau: target-network soft-update rate.
         gamma: discount.
         n_step: n-step returns.
@@ -56,7 +59,7 @@ class CQLConfig:
     lagrange_threshold: float | None = 5.0
     cql_weight: float = 1.0
     num_random: int = 10
-    target_entropy: float | None = None
+    target_entropy: float | Literal["auto"] | None = "auto"
     tau: float = 5e-3
     gamma: float = 0.99
     n_step: int = 1
@@ -65,7 +68,7 @@ class CQLConfig:
 
 
 def build_cql(config: TrainConfig, spec: DataSpec, source: Any = None) -> AlgorithmParts:
-    """CQL-Lagrange: actor, critics, entropy weight and (with Lagrange) the conservative weight, one Adam each."""
+    """CQL-Lagrange: actor, critics and, when tuned, the entropy weight and the conservative weight, one Adam each."""
     from manipagents.losses import CQLLoss
     from manipagents.modules import CQLPolicy, make_qvalue_ensemble, make_tanh_gaussian_actor
 
@@ -78,7 +81,7 @@ def build_cql(config: TrainConfig, spec: DataSpec, source: Any = None) -> Algori
         critic,
         gamma=algo.gamma,
         num_random=algo.num_random,
-        target_entropy="auto" if algo.target_entropy is None else algo.target_entropy,
+        target_entropy=algo.target_entropy,
         lagrange_threshold=algo.lagrange_threshold,
         cql_weight=algo.cql_weight,
         deterministic_backup=algo.deterministic_backup,
@@ -90,9 +93,10 @@ def build_cql(config: TrainConfig, spec: DataSpec, source: Any = None) -> Algori
     optimizers = [
         optimizer_group("actor", loss.actor_network_params, algo.actor_lr, ("loss_actor",), max_grad_norm=clip),
         optimizer_group("critic", loss.qvalue_network_params, algo.critic_lr, ("loss_qvalue",), max_grad_norm=clip),
-        optimizer_group("alpha", [loss.log_alpha], algo.actor_lr, ("loss_alpha",)),
     ]
-    if algo.lagrange_threshold is not None:
+    if loss.automatic_entropy_tuning:
+        optimizers.append(optimizer_group("alpha", [loss.log_alpha], algo.actor_lr, ("loss_alpha",)))
+    if loss.with_lagrange:
         optimizers.append(optimizer_group("alpha_prime", [loss.log_alpha_prime], algo.critic_lr, ("loss_alpha_prime",)))
     return AlgorithmParts(
         loss=loss,
@@ -107,7 +111,8 @@ def build_cql(config: TrainConfig, spec: DataSpec, source: Any = None) -> Algori
 
 def cql_preset(obs_mode: str, dataset_type: str) -> TrainConfig:
     """Tables 14 (low-dim) and 15 (image): Q LR 1e-3 / policy LR 3e-4 (image: 1e-4 both),
-    deterministic backup, Lagrange with tau=5, actor [300, 400], batch 1024 (image: 8)."""
+    deterministic backup, Lagrange with tau=5, actor [300, 400], batch 1024 (image: 8); the
+    tables leave the entropy weight at robomimic's default, tuned towards `-|A|`."""
     image = obs_mode == "image"
     algo = CQLConfig(
         critic_lr=1e-4 if image else 1e-3,
@@ -117,6 +122,7 @@ def cql_preset(obs_mode: str, dataset_type: str) -> TrainConfig:
         deterministic_backup=True,
         bc_start_steps=0,
         lagrange_threshold=5.0,
+        target_entropy="auto",
     )
     return preset_config("cql", obs_mode, dataset_type, algo, batch_size=8 if image else 1024)
 
