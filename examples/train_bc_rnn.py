@@ -75,9 +75,7 @@ def main() -> None:
         f"eval.deterministic={not args.sample_modes}",
         f"eval.video={can_render_offscreen()}",
     ]
-    result = train(apply_overrides(get_preset(f"bc_rnn/low_dim/{args.preset}"), overrides))  # prints the 3 checkpoints
-    print(f"\nrun folder: {result.run_dir}")
-    print(f"learning curves: {result.run_dir / 'learning_curves.png'}")
+    train(apply_overrides(get_preset(f"bc_rnn/low_dim/{args.preset}"), overrides))  # prints the 3 checkpoints
 
 
 if __name__ == "__main__":

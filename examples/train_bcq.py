@@ -58,9 +58,7 @@ def main() -> None:
         overrides += ["algo.critic_lr=1e-3", "algo.action_sampler_lr=1e-3", "algo.actor_lr=1e-3", "algo.tau=5e-3"]
     if not args.rollout_perturbation:
         overrides.append("algo.rollout_perturbation=false")
-    result = train(apply_overrides(get_preset(f"bcq/low_dim/{args.preset}"), overrides))
-    print(f"\nrun folder: {result.run_dir}")
-    print(f"learning curves: {result.run_dir / 'learning_curves.png'}")
+    train(apply_overrides(get_preset(f"bcq/low_dim/{args.preset}"), overrides))
 
 
 if __name__ == "__main__":

@@ -53,9 +53,7 @@ def main() -> None:
         "eval.deterministic=true",
         f"eval.video={can_render_offscreen()}",
     ]
-    result = train(apply_overrides(get_preset(f"cql/low_dim/{args.preset}"), overrides))
-    print(f"\nrun folder: {result.run_dir}")
-    print(f"learning curves: {result.run_dir / 'learning_curves.png'}")
+    train(apply_overrides(get_preset(f"cql/low_dim/{args.preset}"), overrides))
 
 
 if __name__ == "__main__":

@@ -5,7 +5,6 @@ import functools
 import numpy as np
 import pytest
 import torch
-from tensordict import TensorDict
 from torchrl.envs import Compose, InitTracker, SerialEnv, StepCounter, TransformedEnv
 from torchrl.envs.utils import check_env_specs
 

@@ -26,7 +26,7 @@ def test_train_bc_rnn_checkpoints_the_configured_lstm(tmp_path):
     result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     (run,) = (tmp_path / "runs" / "bc_rnn_low_dim_ph_seed0").iterdir()
-    assert f"run folder: {run}" in result.stdout
+    assert f"run folder:      {run}" in result.stdout  # the trainer's report
     for row in ("best success", "lowest valid loss", "last"):
         assert row in result.stdout
     assert (run / "learning_curves.png").is_file()

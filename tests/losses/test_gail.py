@@ -369,7 +369,7 @@ def test_the_reward_scores_s_t_not_s_t_plus_1_and_has_no_gradient():
         expected = gail_reward(disc(batch.clone())["disc_logit"])
     torch.testing.assert_close(first, expected)
     other_next = batch.clone()
-    other_next["next", *OBJECT] = torch.randn(3, 5, 10)
+    other_next[("next", *OBJECT)] = torch.randn(3, 5, 10)
     torch.testing.assert_close(reward(other_next)["next", "reward"], first)
 
 

@@ -96,9 +96,9 @@ def test_actor_output_and_gradient_depend_on_the_goal():
     loss = _loss()
     batch = _batch()
     moved = batch.clone()
-    moved.set(("goal", *POS), batch["goal", *POS] + 1.0)
+    moved.set(("goal", *POS), batch[("goal", *POS)] + 1.0)
     assert not torch.allclose(loss(batch)["loss_actor"], loss(moved)["loss_actor"])
-    goal = batch["goal", *POS].clone().requires_grad_(True)
+    goal = batch[("goal", *POS)].clone().requires_grad_(True)
     batch.set(("goal", *POS), goal)
     (grad,) = torch.autograd.grad(loss(batch)["loss_actor"], goal)
     assert grad.abs().sum() > 0
@@ -108,7 +108,7 @@ def test_cascade_actor_follows_planner_samples_not_dataset_subgoals():
     loss = _loss(mode="cascade")
     batch = _batch()
     moved = batch.clone()
-    moved.set(("goal", *POS), batch["goal", *POS] + 1.0)
+    moved.set(("goal", *POS), batch[("goal", *POS)] + 1.0)
     torch.manual_seed(0)
     first = loss(batch)["loss_actor"]
     torch.manual_seed(0)
@@ -161,7 +161,7 @@ def test_actor_learns_to_follow_the_goal():
         optimizer.step()
     test = _reaching_windows(256, 5, generator)
     shuffled = test.clone()
-    shuffled.set(("goal", *POS), test["goal", *POS][torch.randperm(256, generator=generator)])
+    shuffled.set(("goal", *POS), test[("goal", *POS)][torch.randperm(256, generator=generator)])
     with torch.no_grad():
         right, wrong = loss(test)["loss_actor"], loss(shuffled)["loss_actor"]
     assert right < 0.05, "the actor imitates the goal-directed actions"

@@ -84,7 +84,7 @@ def test_value_transitions_are_the_dataset_transitions_the_windows_start_with():
     for key in shapes:
         torch.testing.assert_close(transitions[key], data[key][anchors])
         # the next frame, and the frame itself at an episode's end, as the dataset's next observation
-        torch.testing.assert_close(transitions["next", *key], data[key][source.next_index[anchors]])
+        torch.testing.assert_close(transitions[("next", *key)], data[key][source.next_index[anchors]])
     torch.testing.assert_close(transitions["action"], data["action"][anchors])
     torch.testing.assert_close(transitions["next", "reward"], data["next", "reward"][anchors])
     assert torch.equal(transitions["next", "terminated"], data["next", "terminated"][anchors])

@@ -8,7 +8,7 @@ from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss
 from torchrl.objectives.value import GAE, TD1Estimator
 
 from manipagents.losses import AuxiliaryStateLoss, make_ppo_loss
-from manipagents.modules import IMAGE_FEATURES_KEY, PRIVILEGED_STATE_KEY, make_ppo_policy, make_privileged_value
+from manipagents.modules import make_ppo_policy, make_privileged_value
 from tests.modules.target_env import OBS_KEY, STATE_KEY, TargetEnv
 
 IMAGE = ("observation", "images", "front")

@@ -17,7 +17,7 @@ from manipagents.modules import (
     make_privileged_value,
     make_state_value,
 )
-from tests.modules.target_env import OBS_KEY, STATE_KEY, TargetEnv
+from tests.modules.target_env import OBS_KEY, TargetEnv
 
 IMAGE = ("observation", "images", "front")
 PROPRIO = {

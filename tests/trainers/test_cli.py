@@ -33,3 +33,23 @@ def test_bad_overrides_exit_with_the_reason():
         main(["train", "bc/lowdim/ph"])
     with pytest.raises(SystemExit, match="--resume continues a run"):
         main(["train", "bc/low_dim/ph", "--resume", "runs/x"])
+
+
+def test_each_algorithm_is_trained_by_the_trainer_its_registry_entry_names():
+    from manipagents.trainers import offline, online
+    from manipagents.trainers.algorithms import algorithm_names
+    from manipagents.trainers.cli import trainer_for
+
+    assert trainer_for("gail_ppo") == (online.train_online, online.resume_online)
+    for name in set(algorithm_names()) - {"gail_ppo"}:
+        assert trainer_for(name) == (offline.train, offline.resume), name
+
+
+def test_a_setting_the_cpu_cannot_run_exits_with_the_reason_not_a_traceback(monkeypatch, tmp_path):
+    from manipagents.trainers import cores
+
+    monkeypatch.setattr(cores, "cpu_bf16_unsupported_reason", lambda: "no bfloat16 matrix instructions")
+    data = tmp_path / "none"  # never read: the refusal comes before the dataset is opened
+    with pytest.raises(SystemExit, match=r"manipagents train: .*train\.precision=fp32"):
+        main(["train", "bc_rnn/low_dim/ph", f"dataset={data}", "env=Lift", "train.precision=bf16",
+              f"output_dir={tmp_path}"])

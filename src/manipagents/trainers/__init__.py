@@ -35,7 +35,7 @@ from manipagents.trainers.config import (
     save_config,
 )
 from manipagents.trainers.arguments import add_budget_arguments, add_run_arguments, budget_overrides, run_overrides
-from manipagents.trainers.cores import configure_cores
+from manipagents.trainers.cores import Bf16UnsupportedError, configure_cores
 from manipagents.trainers.distributed import DistributedContext, init_distributed
 from manipagents.trainers.evaluation import RolloutPolicy, evaluate, record_video
 from manipagents.trainers.logging import RunLogger, make_logger, plot_learning_curves, write_video
@@ -57,6 +57,7 @@ from manipagents.trainers.presets import get_preset, preset_names, rollout_horiz
 from manipagents.trainers.selection import EvalResult, PolicySelection
 
 __all__ = [
+    "Bf16UnsupportedError",
     "ActorConfig",
     "Algorithm",
     "AlgorithmParts",

@@ -50,25 +50,45 @@ def run_train(args: argparse.Namespace) -> int:
     if args.config is not None and "=" in args.config:
         overrides.insert(0, args.config)
         args.config = None
-    if args.resume:
-        if args.config is not None:
-            raise SystemExit("--resume continues a run with its saved config: give overrides only, not a config")
-        from .offline import resume
-
-        resume(args.resume, overrides=overrides)
-        return 0
-    if args.config is None:
-        raise SystemExit("give a preset or config file (manipagents train --list-presets), or --resume RUN")
     from .config import ConfigError
 
     try:
+        if args.resume:
+            if args.config is not None:
+                raise SystemExit("--resume continues a run with its saved config: give overrides only, not a config")
+            resume_run(args.resume, overrides)
+            return 0
+        if args.config is None:
+            raise SystemExit("give a preset or config file (manipagents train --list-presets), or --resume RUN")
         config = resolve_config(args.config, overrides)
-    except ConfigError as error:
+        if args.print_config:
+            print(json.dumps(config_to_dict(config), indent=2))
+            return 0
+        trainer_for(config.algorithm)[0](config)  # its report ends with the run folder and its outputs
+    except ConfigError as error:  # bad values, or a setting this machine cannot run (bf16)
         raise SystemExit(f"manipagents train: {error}") from None
-    if args.print_config:
-        print(json.dumps(config_to_dict(config), indent=2))
-        return 0
-    from .offline import train
-
-    train(config)  # its report ends with the run folder and the outputs in it
     return 0
+
+
+def trainer_for(algorithm: str):
+    """`(train, resume)` of the trainer that runs `algorithm`: online or offline."""
+    from .algorithms import get_algorithm
+
+    if get_algorithm(algorithm).online:
+        from .online import resume_online, train_online
+
+        return train_online, resume_online
+    from .offline import resume, train
+
+    return train, resume
+
+
+def resume_run(run: str, overrides: list[str]) -> None:
+    """Continue the run in `run` with the trainer its saved config names."""
+    from .checkpoint import load_checkpoint
+    from .config import config_from_dict
+
+    path = Path(run)
+    checkpoint = path / "checkpoints" / "last.pt" if path.is_dir() else path
+    algorithm = config_from_dict(load_checkpoint(checkpoint)["config"]).algorithm
+    trainer_for(algorithm)[1](run, overrides=overrides)

@@ -40,7 +40,13 @@ from torch.utils._pytree import tree_map
 
 from .config import ConfigError
 
-__all__ = ["Bf16UnsupportedError", "configure_cores", "cpu_bf16_unsupported_reason", "require_cpu_bf16"]
+__all__ = [
+    "Bf16UnsupportedError",
+    "check_precision",
+    "configure_cores",
+    "cpu_bf16_unsupported_reason",
+    "require_cpu_bf16",
+]
 
 _PROBE_TOLERANCE = 0.05  # LSTM outputs lie in (-1, 1); bfloat16 keeps 8 significant bits
 
@@ -92,6 +98,13 @@ def cpu_bf16_unsupported_reason() -> str | None:
     if x86 and not (torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()):
         return "it has no bfloat16 matrix instructions (AVX512-BF16 or AMX)"
     return _bf16_lstm_failure()
+
+
+def check_precision(precision: str, device: torch.device) -> None:
+    """Refuse `train.precision=bf16` up front (before any data loads) where `device` is a
+    CPU without bfloat16 matrix support; see `require_cpu_bf16`."""
+    if precision == "bf16" and torch.device(device).type == "cpu":
+        require_cpu_bf16()
 
 
 def require_cpu_bf16() -> None:

@@ -136,9 +136,12 @@ class Algorithm:
             or None when a checkpoint's policy is rebuilt without it (an algorithm that
             learns from an environment gets its `spec` from the env's specs instead).
         presets: preset name → function returning a fresh `TrainConfig`.
+        online: whether it learns from environment interaction (the online trainer,
+            `train_online`) rather than from a dataset alone (`train`).
     """
 
     name: str
     config: type
     build: Builder
     presets: Mapping[str, Callable[[], TrainConfig]] = field(default_factory=dict)
+    online: bool = False
