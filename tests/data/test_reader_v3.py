@@ -9,7 +9,10 @@ import numpy as np
 import pytest
 import torch
 
-lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+lerobot_dataset = pytest.importorskip(
+    "lerobot.datasets.lerobot_dataset",
+    reason="needs lerobot 0.4.x, the cross-check reference, which the [dev] extra installs on Python 3.10/3.11 only",
+)  # the fixtures are written by lerobot itself
 
 import manipagents.data.cache as cache_module  # noqa: E402
 from manipagents.data import load_lerobot  # noqa: E402

@@ -9,7 +9,10 @@ from __future__ import annotations
 import pytest
 import torch
 
-lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
+lerobot_dataset = pytest.importorskip(
+    "lerobot.datasets.lerobot_dataset",
+    reason="needs lerobot 0.4.x, the cross-check reference, which the [dev] extra installs on Python 3.10/3.11 only",
+)  # the fixtures are written by lerobot itself
 
 from manipagents.data import load_lerobot, make_replay_buffer  # noqa: E402
 from tests.data.fixtures import CAMERA, write_lerobot_dataset  # noqa: E402

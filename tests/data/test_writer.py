@@ -10,13 +10,19 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-lerobot_dataset = pytest.importorskip("lerobot.datasets.lerobot_dataset")
-
-from manipagents.data import DatasetError, LeRobotWriter, load_lerobot  # noqa: E402
-from manipagents.data.splits import make_splits  # noqa: E402
-from tests.data.fixtures import CAMERA, feature_specs, synthetic_episode, write_our_dataset  # noqa: E402
+from manipagents.data import DatasetError, LeRobotWriter, load_lerobot
+from manipagents.data.splits import make_splits
+from tests.data.fixtures import CAMERA, feature_specs, synthetic_episode, write_our_dataset
 
 LENGTHS = (6, 9, 7)
+
+
+def lerobot_dataset():
+    """lerobot's dataset module, for the tests that read our datasets back through it."""
+    return pytest.importorskip(
+        "lerobot.datasets.lerobot_dataset",
+        reason="needs lerobot 0.4.x, the cross-check reference, which the [dev] extra installs on Python 3.10/3.11 only",
+    )
 
 
 def concat(episodes, key):
@@ -31,7 +37,7 @@ def written(tmp_path_factory):
     for mode in ("image", "video"):
         root = base / mode
         episodes = write_our_dataset(root, lengths=LENGTHS, image_mode=mode, state=True)
-        ds = lerobot_dataset.LeRobotDataset("test/ours", root=root, video_backend="pyav")
+        ds = lerobot_dataset().LeRobotDataset("test/ours", root=root, video_backend="pyav")
         out[mode] = (root, episodes, [ds[i] for i in range(len(ds))])
     return out
 
@@ -109,7 +115,7 @@ def test_default_split_is_stratified_by_the_split_groups(tmp_path):
     assert src.filter_keys == {**groups, "few": [0, 9]}
     assert src.meta == {**meta, "split_seed": 0}
     # LeRobotDataset tolerates the sidecar and list-valued splits
-    ds = lerobot_dataset.LeRobotDataset("test/ours", root=tmp_path / "ds")
+    ds = lerobot_dataset().LeRobotDataset("test/ours", root=tmp_path / "ds")
     assert ds.num_episodes == 10
 
 
@@ -141,7 +147,7 @@ def test_small_file_limits_spread_episodes_over_several_files(tmp_path):
                                  data_file_size_mb=1e-4, video_file_size_mb=1e-4)
     assert len(list((root / "data").glob("*/*.parquet"))) == 3
     assert len(list((root / "videos" / CAMERA).glob("*/*.mp4"))) == 3
-    ds = lerobot_dataset.LeRobotDataset("test/ours", root=root, video_backend="pyav")
+    ds = lerobot_dataset().LeRobotDataset("test/ours", root=root, video_backend="pyav")
     theirs = torch.stack([ds[i]["observation.state"] for i in range(len(ds))]).numpy()
     assert np.array_equal(theirs, concat(episodes, "observation.state"))
     images = torch.stack([as_uint8_hwc(ds[i][CAMERA]) for i in range(len(ds))])

@@ -114,7 +114,7 @@ def test_each_backend_gets_its_own_form():
 
 def test_an_unsanitised_preset_config_is_what_tensorboard_rejects(tmp_path):
     """Guards the TensorBoard tests below: the flat raw config (None and list values) fails."""
-    pytest.importorskip("tensorboard")
+    pytest.importorskip("tensorboard", reason="the tensorboard backend needs tensorboard, which the [dev] extra installs")
     logger = make_logger("tensorboard", exp_name="logs", log_dir=tmp_path)
     with pytest.raises(ValueError, match="value should be one of int, float, str, bool, or torch.Tensor"):
         logger.log_hparams(_dotted(config_to_dict(get_preset("iris/low_dim/mh"))))
@@ -172,7 +172,7 @@ def _assert_tensorboard_holds(recorded: dict[str, object], config: dict[str, obj
 
 @pytest.mark.parametrize("preset", PRESETS)
 def test_tensorboard_records_every_presets_full_config_and_the_scalars(tmp_path, preset):
-    pytest.importorskip("tensorboard")
+    pytest.importorskip("tensorboard", reason="the tensorboard backend needs tensorboard, which the [dev] extra installs")
     config = config_to_dict(get_preset(preset))
     _log_run(RunLogger(make_logger("tensorboard", exp_name="logs", log_dir=tmp_path)), config)
     _assert_tensorboard_holds(_tensorboard_hparams(tmp_path / "logs"), config)
@@ -186,7 +186,7 @@ def test_tensorboard_records_every_presets_full_config_and_the_scalars(tmp_path,
 @pytest.fixture
 def wandb_offline(tmp_path, monkeypatch):
     """W&B in offline mode with every file of its own under `tmp_path`; no network, no account."""
-    wandb = pytest.importorskip("wandb")
+    wandb = pytest.importorskip("wandb", reason="the wandb backend needs wandb, which the [dev] extra installs")
     monkeypatch.setenv("WANDB_MODE", "offline")
     monkeypatch.setenv("WANDB_SILENT", "true")
     for name in ("WANDB_CONFIG_DIR", "WANDB_CACHE_DIR", "WANDB_DATA_DIR", "WANDB_ARTIFACT_DIR"):
@@ -235,7 +235,7 @@ def test_wandb_offline_records_a_presets_full_config_and_the_scalars(tmp_path, w
 def test_a_resumed_run_logs_each_epoch_once(tmp_path, backend):
     """Kill after epoch 2 of 4 and resume: the backend's files hold epochs 1-4 once, as the history says."""
     if backend == "tensorboard":
-        pytest.importorskip("tensorboard")
+        pytest.importorskip("tensorboard", reason="the tensorboard backend needs tensorboard, which the [dev] extra installs")
     source = SyntheticSource()
     config = tiny_config("bc/low_dim/ph", tmp_path, f"logging.backend={backend}", "train.num_epochs=3")
     with pytest.raises(Interrupted):
@@ -269,7 +269,7 @@ class _Stop(Exception):
     "flags, backend", [([], "csv"), (["--logger", "tensorboard"], "tensorboard"), (["--logger", "wandb"], "wandb")]
 )
 def test_the_main_job_logs_where_it_is_told_whatever_is_installed(monkeypatch, flags, backend):
-    pytest.importorskip("tensorboard")  # the old default switched to it when importable
+    pytest.importorskip("tensorboard", reason="the tensorboard backend needs tensorboard, which the [dev] extra installs")  # the old default switched to it when importable
     spec = importlib.util.spec_from_file_location("train_iris_example", EXAMPLES / "train_iris.py")
     example = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(example)
