@@ -100,3 +100,62 @@ def test_bcq_rollout_policy_perturbs_its_candidates_only_when_asked(rollout_pert
     assert parts.loss.has_actor and any(group.name == "actor" for group in parts.optimizers)  # trained either way
     assert (parts.policy.perturbation is parts.loss.actor_network) == rollout_perturbation
     assert (parts.policy.perturbation is None) != rollout_perturbation
+
+
+def _cql_groups(overrides: list[str]) -> tuple[object, set[str]]:
+    source = SyntheticSource()
+    cfg = apply_overrides(get_preset("cql/low_dim/ph"), [*TINY["cql"], *overrides])
+    parts = build_algorithm(cfg, data_spec(source, observation_keys(cfg, source)), source)
+    return parts.loss, {group.name for group in parts.optimizers}
+
+
+@pytest.mark.parametrize(
+    ("overrides", "tuned_alpha", "dual"),
+    [
+        ([], True, True),  # Table 14: alpha tuned towards -|A| (robomimic's "default"), Lagrange with tau = 5
+        (["algo.target_entropy=-3.5"], True, True),
+        (["algo.target_entropy=none"], False, True),  # robomimic's None: alpha fixed at 1
+        (["algo.lagrange_threshold=-1"], True, False),  # robomimic's negative target_q_gap: fixed cql_weight
+        (["algo.lagrange_threshold=none", "algo.target_entropy=null"], False, False),
+    ],
+)
+def test_cql_builder_tunes_only_the_weights_robomimic_tunes(overrides, tuned_alpha, dual):
+    loss, groups = _cql_groups(overrides)
+    assert groups == {"actor", "critic", *(["alpha"] if tuned_alpha else []), *(["alpha_prime"] if dual else [])}
+    assert (loss.automatic_entropy_tuning, loss.with_lagrange) == (tuned_alpha, dual)
+    assert any(p is loss.log_alpha for p in loss.parameters()) == tuned_alpha
+    if tuned_alpha:
+        assert loss.target_entropy_value(7) == (-3.5 if overrides == ["algo.target_entropy=-3.5"] else -7.0)
+    else:
+        assert float(loss.log_alpha.exp()) == 1.0
+
+
+def test_cql_target_entropy_rejects_other_words_by_key():
+    from manipagents.trainers import ConfigError
+
+    assert get_preset("cql/low_dim/mh").algo.target_entropy == "auto"
+    with pytest.raises(ConfigError, match="algo.target_entropy"):
+        apply_overrides(get_preset("cql/low_dim/ph"), ["algo.target_entropy=default"])
+
+
+def _linear_sizes(module: torch.nn.Module) -> list[tuple[int, int]]:
+    return [(m.in_features, m.out_features) for m in module.modules() if isinstance(m, torch.nn.Linear)]
+
+
+@pytest.mark.parametrize(
+    ("overrides", "hidden"),
+    [([], [1024, 1024]), (["algo.gmm_dims=[32]", "algo.gmm_num_modes=3"], [32])],
+)
+def test_bcq_gmm_sampler_takes_its_own_actor_sizes_not_the_vae_dims(overrides, hidden):
+    """robomimic's BCQ_GMM builds its sampler from `action_sampler.actor_layer_dims` (BC's actor, 1024 x 1024)."""
+    from manipagents.modules import GMMHead
+
+    source = SyntheticSource()
+    cfg = apply_overrides(get_preset("bcq/low_dim/ph"), ["algo.action_sampler=gmm", "algo.vae_dims=[16]", *overrides])
+    spec = data_spec(source, observation_keys(cfg, source))
+    parts = build_algorithm(cfg, spec, source)
+    (head,) = [m for m in parts.loss.action_sampler.modules() if isinstance(m, GMMHead)]
+    modes, obs_dim = cfg.algo.gmm_num_modes, sum(shape[-1] for shape in spec.obs_shapes.values())
+    sizes = [obs_dim, *hidden, modes * (2 * spec.action_dim + 1)]
+    assert _linear_sizes(head.mlp) == list(zip(sizes[:-1], sizes[1:]))
+    assert (head.num_modes, head.min_std) == (modes, 1e-4)
