@@ -47,6 +47,7 @@ nav:
       - Write your own transform: write-transform.md
       - Environment transforms: transforms.md
       - Reproduce the robomimic study: robomimic-study.md
+      - Scaling out: scaling-out.md
       - Add your own task: add-task.md
       - Add an algorithm: add-algorithm.md
   - Algorithms:

@@ -145,7 +145,7 @@ class TwoNetLoss(LossModule):
         return TensorDict({"loss_a": (self.a(x) * self.b(x)).sum(), "loss_b": self.b(x).square().sum()}, [])
 
 
-def test_each_optimiser_applies_only_the_gradients_of_its_own_terms():
+def test_a_term_reaching_another_optimisers_network_is_reported():
     loss = TwoNetLoss()
     sgd = lambda m: torch.optim.SGD(m.parameters(), lr=1.0)  # noqa: E731
     parts = AlgorithmParts(
@@ -158,14 +158,9 @@ def test_each_optimiser_applies_only_the_gradients_of_its_own_terms():
     trainer = OfflineTrainer(TrainConfig(), parts, spec, train_buffer=None)
     batch = TensorDict({"x": torch.randn(5, 3)}, [5])
     before = {k: v.clone() for k, v in loss.state_dict().items()}
-    x = batch["x"]
-    grad_b = torch.autograd.grad(loss.b(x).square().sum(), list(loss.b.parameters()))
-    grad_a = torch.autograd.grad((loss.a(x) * loss.b(x)).sum(), list(loss.a.parameters()))
-    trainer.optimize(batch)
-    assert torch.allclose(loss.b.weight, before["b.weight"] - grad_b[0])
-    assert torch.allclose(loss.b.bias, before["b.bias"] - grad_b[1])
-    assert torch.allclose(loss.a.weight, before["a.weight"] - grad_a[0])
-    assert torch.allclose(loss.a.bias, before["a.bias"] - grad_a[1])
+    with pytest.raises(ValueError, match=r"\['loss_a'\] of optimiser 'a' give gradients to the parameters of optimiser\(s\) \['b'\]"):
+        trainer.optimize(batch)
+    assert all(torch.equal(v, before[k]) for k, v in loss.state_dict().items()), "nothing was applied"
 
 
 def test_init_weights_starts_a_fresh_run_from_a_checkpoints_networks(tmp_path):

@@ -4,8 +4,7 @@ Launch the same command on every process with `torchrun` (one machine:
 `torchrun --nproc-per-node=2 -m manipagents.cli train ...`; several machines: the same
 command on each with `--nnodes=N --rdzv-backend=c10d --rdzv-endpoint=HOST:PORT`). Each
 rank samples its own batches (its sampler's seed is derived from the run's seed and the
-rank) and runs the loss through a
-[`DistributedDataParallel`][torch.nn.parallel.DistributedDataParallel] wrapper, which
+rank) and runs the loss through torch's `DistributedDataParallel` wrapper, which
 averages the gradients across ranks with bucketed all-reduces overlapped with the
 backward pass; every rank then applies the same optimiser steps, so the replicas stay
 identical and the effective batch is `world_size x train.batch_size`. The backend is

@@ -43,9 +43,10 @@ from .config import TrainConfig, apply_overrides, config_from_dict, config_to_di
 from .distributed import DistributedContext, init_distributed
 from .evaluation import RolloutPolicy, evaluate, record_video
 from .logging import TRAIN_KEY, VALID_KEY, RunLogger, make_logger, write_video
-from .cores import configure_cores
-from .parts import AlgorithmParts, DataSpec
+from .cores import check_precision, configure_cores
+from .parts import AlgorithmParts, DataSpec, OptimizerGroup
 from .presets import rollout_horizon
+from .provenance import finish_run_record, start_run_record
 from .selection import SELECTION_TAGS, EvalResult, PolicySelection
 
 __all__ = [
@@ -108,7 +109,8 @@ class OfflineTrainer:
         video_env_factory: builds a one-env env emitting camera frames for videos.
         run_dir: where checkpoints, logs, plots and videos go (None: nothing is written).
         logger: per-epoch metrics.
-        context: this process's place in a data-parallel run.
+        context: this process's place in a data-parallel run; the trainer runs the loss
+            through `context.data_parallel(parts.loss)` (its `model`).
         device: the training device.
         callbacks: called as `callback(trainer, epoch, metrics)` after every epoch.
     """
@@ -150,6 +152,7 @@ class OfflineTrainer:
         self.epoch = 0
         self.step = 0
         self._env: EnvBase | None = None
+        self._terms_checked = False
 
     # ------------------------------------------------------------------ loop
 
@@ -204,17 +207,10 @@ class OfflineTrainer:
         return metrics
 
     def optimize(self, batch: TensorDictBase) -> TensorDictBase:
-        """One gradient step of every optimiser on `batch`; returns the detached loss entries.
-
-        Target networks are updated after the optimiser steps.
-        """
+        """One gradient step of every optimiser on `batch` (`backward`, then `apply_gradients`);
+        returns the detached loss entries."""
         out = self.backward(batch)
-        for group in self.parts.optimizers:
-            if group.max_grad_norm is not None:
-                torch.nn.utils.clip_grad_norm_(group.parameters, group.max_grad_norm)
-            group.optimizer.step()
-        for updater in self.parts.updaters:
-            updater.step()
+        self.apply_gradients()
         return out.detach()
 
     def backward(self, batch: TensorDictBase) -> TensorDictBase:
@@ -223,16 +219,30 @@ class OfflineTrainer:
         Every loss isolates its terms (a term that reads another network reads it
         detached or through its target copy), so `d(sum_g L_g)/d theta_g = dL_g/d theta_g`:
         one backward gives each optimiser group exactly the gradient of its own terms.
-        In a data-parallel run the gradients are averaged across ranks during this
-        backward, `g = (1/W) sum_r g_r`.
+        The first call checks this (see `check_terms_are_isolated`). In a data-parallel
+        run the gradients are averaged across ranks during this backward,
+        `g = (1/W) sum_r g_r`.
         """
         out = self.model(batch)
         groups = self.parts.optimizers
+        if not self._terms_checked:
+            check_terms_are_isolated(out, groups)
+            self._terms_checked = True
         for group in groups:
             group.optimizer.zero_grad(set_to_none=True)
         total = sum(out.get(key) for group in groups for key in group.loss_keys)
         total.backward()
         return out
+
+    def apply_gradients(self) -> None:
+        """Clip each group's gradient norm (where it has a limit), step its optimiser, then
+        soft-update the target networks."""
+        for group in self.parts.optimizers:
+            if group.max_grad_norm is not None:
+                torch.nn.utils.clip_grad_norm_(group.parameters, group.max_grad_norm)
+            group.optimizer.step()
+        for updater in self.parts.updaters:
+            updater.step()
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
@@ -397,6 +407,29 @@ class OfflineTrainer:
 
 
 # ---------------------------------------------------------------------- helpers
+
+
+def check_terms_are_isolated(out: TensorDictBase, groups: Sequence[OptimizerGroup]) -> None:
+    """Raise when a group's `loss_*` terms give a non-zero gradient to another group's parameters.
+
+    The trainer back-propagates the sum of all groups' terms once, which gives each group
+    the gradient of its own terms only if no term reaches another group's parameters
+    (a term that reads another network must read it detached or through its target copy).
+    """
+    for group in groups:
+        others = {id(p): other.name for other in groups if other is not group for p in other.parameters}
+        params = [p for other in groups if other is not group for p in other.parameters]
+        if not params:
+            continue
+        total = sum(out.get(key) for key in group.loss_keys)
+        grads = torch.autograd.grad(total, params, retain_graph=True, allow_unused=True)
+        reached = sorted({others[id(p)] for p, g in zip(params, grads) if g is not None and bool(g.ne(0).any())})
+        if reached:
+            raise ValueError(
+                f"the terms {list(group.loss_keys)} of optimiser {group.name!r} give gradients to the parameters of "
+                f"optimiser(s) {reached}: a term that reads another optimiser's network must read it detached "
+                "(or through its target copy), so that one backward of all terms gives each optimiser its own gradient"
+            )
 
 
 def _mean_scalars(outputs: Sequence[TensorDictBase]) -> dict[str, float]:
@@ -721,6 +754,7 @@ def train(
     `manipagents.trainers.distributed`).
     """
     context, device = _training_device(config)
+    check_precision(config.train.precision, device)
     source = source if source is not None else _load_source_once_per_machine(config, context)
     config = _with_dataset_env(config, source)
     spec = data_spec(source, observation_keys(config, source))
@@ -728,6 +762,8 @@ def train(
     normalizer = make_normalizer(config, source, spec)
     train_buffer, valid_buffer, generators = _replay_buffers(config, parts, source, context.rank, device, normalizer)
     folder, logger = _run_outputs(config, context, run_dir, log_hparams=checkpoint is None)
+    if folder is not None:
+        start_run_record(folder, config, source, resumed=checkpoint is not None)
     factory, video_factory = _env_factories(config, parts, spec, env_factory, wants_rollouts=context.is_main)
     trainer = OfflineTrainer(
         config,
@@ -749,6 +785,8 @@ def train(
         trainer.load_state_dict(checkpoint)
     try:
         result = trainer.fit()
+        if folder is not None:
+            finish_run_record(folder, result.selection)
     finally:
         trainer.close()
     return _shared_result(result, context)

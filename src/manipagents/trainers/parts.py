@@ -36,8 +36,11 @@ class OptimizerGroup:
     Attributes:
         name: how the optimiser is named in logs and checkpoints.
         optimizer: the optimiser over this group's parameters.
-        loss_keys: the loss terms back-propagated into this group's parameters (only
-            into them: other parameters receive no gradient from these terms).
+        loss_keys: the loss terms that train this group's parameters. The loss must keep
+            them off every other group's parameters (cross-network terms read detached or
+            target parameters): the offline trainer back-propagates the sum of all groups'
+            terms in one pass, as `DistributedDataParallel` needs, and checks on its first
+            step that no term leaks into another group.
         max_grad_norm: clip the group's gradient norm to this value (None: no clipping).
     """
 
