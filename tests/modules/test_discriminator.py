@@ -96,3 +96,28 @@ def test_bad_configuration_is_rejected():
         Discriminator({"action": (7,)}, action_dim=7)
     with pytest.raises(ValueError, match=r"has shape \(2, 9\)"):
         Discriminator({OBJECT: (10,)})(TensorDict({OBJECT: torch.zeros(2, 9)}, [2]))
+
+
+def test_standardize_uses_the_mean_and_floored_std_of_the_samples_and_travels_with_the_state_dict():
+    disc = Discriminator({OBJECT: (3,)})
+    samples = TensorDict({OBJECT: torch.tensor([[1.0, 10.0, 5.0], [3.0, 30.0, 5.001]])}, [2])
+    disc.standardize(samples, min_scale=0.01)
+    std = torch.tensor([2.0, 20.0, 0.001]).div(2).mul(2**0.5)  # sample std of two values: |a - b| / sqrt(2)
+    torch.testing.assert_close(disc.feature_loc, torch.tensor([2.0, 20.0, 5.0005]))
+    torch.testing.assert_close(disc.feature_scale, torch.stack([std[0], std[1], torch.tensor(0.01)]))  # third floored
+    x = torch.tensor([[4.0, 0.0, 5.0]])
+    linear = disc.mlp[0]
+    expected = linear((x - disc.feature_loc) / disc.feature_scale)
+    torch.testing.assert_close(linear.forward(disc.encoder(x)), linear(x))  # control: the encoder itself is identity
+    h = disc.mlp[1](expected)
+    for layer in list(disc.mlp)[2:]:
+        h = layer(h)
+    torch.testing.assert_close(disc.logits(TensorDict({OBJECT: x}, [1])), h)
+    rebuilt = Discriminator({OBJECT: (3,)})
+    rebuilt.load_state_dict(disc.state_dict())
+    torch.testing.assert_close(rebuilt.logits(TensorDict({OBJECT: x}, [1])), h)
+
+
+def test_standardize_rejects_samples_without_its_keys():
+    with pytest.raises(KeyError, match="lack"):
+        Discriminator({OBJECT: (10,)}).standardize(TensorDict({ARM: torch.zeros(4, 3)}, [4]))

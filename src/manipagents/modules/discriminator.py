@@ -1,6 +1,8 @@
 """The GAIL discriminator of Zhu et al. 2018: an object-centric MLP that outputs one logit.
 
-`D_psi(s[, a]) = sigmoid(MLP([features(s)[, a]]))` (Sec. III-B.3, App. A, App. C). The
+`D_psi(s[, a]) = sigmoid(MLP(([features(s)[, a]] - mu) / sigma))` (Sec. III-B.3, App. A,
+App. C), with `mu`, `sigma` the per-feature mean and (floored) standard deviation of the
+demonstrations (`Discriminator.standardize`; identity until it is called). The
 module returns the logit, not the probability: the loss and the reward take it through
 stable log-sigmoid / softplus functions (see `GAILDiscriminatorLoss` and `gail_reward`
 in `manipagents.losses`).
@@ -33,6 +35,14 @@ class Discriminator(TensorDictModuleBase):
     action out to discriminate on states alone (Fig. 5a). Entries are flattened and
     concatenated in sorted key order (`in_keys`), cast to float32, and the logit is
     written to `out_key` with shape `[*B, 1]`; any leading batch dimensions work.
+
+    Input standardisation. Object features vary by centimetres (Lift's cube moves in a
+    6 cm square; the gripper-to-cube displacement shrinks from about 20 cm to under
+    3 cm): raw, they barely move a tanh MLP at its default initialisation, and a few
+    discriminator updates per batch cannot tell demonstration states from the policy's.
+    `standardize(demonstrations)` stores `mu` and `sigma = max(std, min_scale)` (buffers,
+    saved with the weights); the floor keeps near-constant features (a resting cube's
+    tilt) from turning numerical noise into a decisive feature.
 
     Args:
         feature_shapes: the observation entries the discriminator reads and the shape
@@ -85,6 +95,8 @@ class Discriminator(TensorDictModuleBase):
             num_cells=list(hidden_dims),
             activation_class=nn.Tanh,
         )
+        self.register_buffer("feature_loc", torch.zeros(self.encoder.out_dim))
+        self.register_buffer("feature_scale", torch.ones(self.encoder.out_dim))
         self.in_keys: list[NestedKey] = list(self.encoder.in_keys)
         self.out_keys: list[NestedKey] = [unravel_key(out_key)]
         self.reads_action = action_dim is not None
@@ -98,7 +110,26 @@ class Discriminator(TensorDictModuleBase):
                 present = sorted(tensordict.keys(include_nested=True, leaves_only=True), key=str)
                 raise KeyError(f"the discriminator reads {key!r}, which this TensorDict lacks; it holds {present}")
             values.append(value)
-        return self.mlp(self.encoder(*values))
+        return self.mlp((self.encoder(*values) - self.feature_loc) / self.feature_scale)
+
+    @torch.no_grad()
+    def standardize(self, samples: TensorDictBase, *, min_scale: float = 1e-2) -> None:
+        """Standardise the inputs with the per-feature mean and std of `samples` (e.g. the demonstrations).
+
+        `mu = mean(x)`, `sigma = max(std(x), min_scale)` over the flattened batch of
+        `samples`, which must hold every entry the discriminator reads.
+        """
+        if not min_scale > 0:
+            raise ValueError(f"min_scale must be positive, got {min_scale}")
+        missing = [key for key in self.in_keys if key not in samples.keys(include_nested=True)]
+        if missing:
+            raise KeyError(f"cannot standardise the discriminator: the samples lack {missing}")
+        flat = samples.select(*self.in_keys).reshape(-1)
+        if flat.numel() < 2:
+            raise ValueError(f"standardising needs at least 2 samples, got {flat.numel()}")
+        x = self.encoder(*(flat.get(key) for key in self.in_keys))
+        self.feature_loc.copy_(x.mean(0))
+        self.feature_scale.copy_(x.std(0).clamp_min(min_scale))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict.set(self.out_keys[0], self.logits(tensordict))
