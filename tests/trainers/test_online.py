@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import functools
 import os
 
 import pytest
@@ -14,8 +15,11 @@ from manipagents.data.errors import DatasetError
 from manipagents.envs import make_env
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.envs.rewards import LIFT_STAGES
+from manipagents.envs.tasks.lift import Lift
+from manipagents.modules.actor_critic import EncodedMLP
 from manipagents.trainers import ConfigError, apply_overrides, get_preset, load_checkpoint, load_policy
 from manipagents.trainers.algorithms.gail_ppo import ARM_KEYS, network_keys
+from manipagents.trainers.evaluation import RolloutPolicy
 from manipagents.trainers.offline import build_parts
 from manipagents.trainers.online import (
     EpisodeTracker,
@@ -25,10 +29,13 @@ from manipagents.trainers.online import (
     adapt_kl_beta,
     check_action_spec,
     demonstration_buffer,
+    evaluate_stages,
     make_collector,
     make_curriculum,
     make_training_env,
     resume_online,
+    stage_rates,
+    standardize_networks,
     train_online,
 )
 
@@ -110,8 +117,8 @@ def test_each_network_reads_only_its_own_keys_and_optimisers_partition_them(demo
 def _batches(config, parts, demos, count):
     curriculum = make_curriculum(config, demos)
     collector = make_collector(
-        config, lambda: make_training_env(config, parts, curriculum, seed=0), parts.policy, parts.loss.reward,
-        total_frames=count * config.algo.frames_per_batch,
+        config, functools.partial(make_training_env, config, parts, curriculum), parts.policy, parts.loss.reward,
+        total_frames=count * config.algo.frames_per_batch, seed=0,
     )
     batches = [batch for batch in collector]
     collector.shutdown()
@@ -187,6 +194,91 @@ def test_episode_tracker_joins_episodes_across_windows():
     out = tracker.update(window([[3, 4], [5, 0]], [[0, 0], [1, 0]], [[True, False], [False, True]]))
     # env 0: 1 + 2 + 3 over three steps, stage 2 reached; env 1: its second episode, 5 + 0
     assert out == {"episode/task_return": 5.5, "episode/gail_return": 2.5, "episode/stage": 1.5, "episode/success": 0.5}
+
+
+def test_stage_evaluation_counts_each_episode_up_to_its_first_end(demos):
+    from tensordict.nn import TensorDictModule
+
+    from manipagents.envs import DemoCurriculumReset
+
+    reach = DemoCurriculumReset.from_dataset(demos, eps=0.0).clusters[1]
+    curriculum = DemoCurriculumReset("Lift", {1: reach[:1]}, eps=0.0)  # every episode starts in reach of the cube
+    still = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], 7), [("observation", "object")], ["action"])
+
+    def env():
+        return make_env("Lift", 2, horizon=3, reward="staged", seed=0, curriculum=curriculum, terminate_on_success=False)
+
+    # the rollout runs 5 steps, past the 3-step episodes: the restarted episodes must not count
+    result, stages = evaluate_stages(env(), still, 3, horizon=5, seed=0)
+    by_hand = env()
+    by_hand.set_seed(0)
+    first = by_hand.rollout(3, still)["next"]
+    assert result.num_rollouts == 3 and result.mean_length == 3.0
+    assert stages[:2].tolist() == first["stage"].squeeze(-1).amax(-1).tolist() and stages.min() >= 1
+    returns = first["reward"].squeeze(-1).sum(-1)
+    assert abs(result.mean_return - float(torch.cat([returns, returns[:1]]).mean())) < 1e-6
+    assert stage_rates(stages, 2)["eval/stage_1_rate"] == 1.0
+
+
+# --------------------------------------------------------------------------- input standardisation
+
+
+def _first_layer_inputs(network, td):
+    """What the first linear layer of `network`'s low-dim MLP receives on `td`."""
+    (mlp,) = [m for m in network.modules() if isinstance(m, EncodedMLP)]
+    first = next(m for m in mlp.mlp.modules() if isinstance(m, torch.nn.Linear))
+    seen = []
+    handle = first.register_forward_pre_hook(lambda module, args: seen.append(args[0].detach()))
+    with torch.no_grad():
+        network(td)
+    handle.remove()
+    return seen[0].reshape(-1, first.in_features)
+
+
+def _standardised_by_hand(raw: torch.Tensor) -> torch.Tensor:
+    return (raw - raw.mean(0)) / raw.std(0).clamp_min(1e-2)
+
+
+def test_the_policy_and_the_value_see_inputs_standardised_by_the_demonstrations(demos):
+    config = _config(f"dataset={demos.root}")
+    spec, parts = _parts(config, demos)
+    raw_policy, raw_value = copy.deepcopy(parts.policy), copy.deepcopy(parts.loss.ppo.critic_network)
+    standardize_networks(config, parts, spec, demos)
+    steps = demos.as_tensordict()
+    observations = steps.select(*parts.policy.in_keys, strict=False)
+    observations["is_init"] = torch.ones(steps.shape[0], 1, dtype=torch.bool)
+    raw = _first_layer_inputs(raw_policy, observations.clone())
+    assert (raw.std(0) < 0.1).sum() >= 10  # positions in metres: the raw inputs barely vary
+    assert torch.allclose(_first_layer_inputs(parts.policy, observations), _standardised_by_hand(raw), atol=1e-4)
+    # the value's privileged state as the env emits it at each demonstration state (not the stored slice)
+    env = Lift(extra_obs=("privileged",))
+    privileged = torch.stack([
+        torch.as_tensor(env.reset(options={"state": state.numpy()})[0]["privileged_state"]) for state in steps["state"]
+    ]).float()
+    states = TensorDict({("observation", "privileged_state"): privileged}, [len(privileged)])
+    raw = _first_layer_inputs(raw_value, states.clone())
+    value_in = _first_layer_inputs(parts.loss.ppo.critic_network, states)
+    assert torch.allclose(value_in, _standardised_by_hand(raw), atol=1e-3)
+
+
+def test_a_reloaded_policy_acts_as_the_trained_one(demos, tmp_path):
+    config = _config(f"dataset={demos.root}")
+    spec, parts = _parts(config, demos)
+    raw = copy.deepcopy(parts.policy)  # same weights, identity statistics
+    standardize_networks(config, parts, spec, demos)
+    trainer = OnlineTrainer(config, parts, spec, demonstrations=None, factories=None, run_dir=tmp_path)
+    trainer.save(["last"])
+    loaded = load_policy(tmp_path / "checkpoints" / "last.pt")
+
+    def actions(policy):
+        env = make_env("Lift", 2, horizon=5, seed=3)
+        env.append_transform(parts.env_transforms[0].clone())
+        with torch.no_grad():
+            return env.rollout(5, policy)["action"]
+
+    trained = actions(RolloutPolicy(parts.policy, deterministic=True))
+    assert torch.equal(actions(loaded.policy), trained)
+    assert not torch.allclose(actions(RolloutPolicy(raw, deterministic=True)), trained, atol=1e-3)
 
 
 # --------------------------------------------------------------------------- bad input

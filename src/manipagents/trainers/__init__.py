@@ -22,6 +22,7 @@ from manipagents.trainers.algorithms.iris import IRISConfig
 from manipagents.trainers.builders import ActorConfig, RNNConfig, optimizer_group
 from manipagents.trainers.checkpoint import load_checkpoint, save_checkpoint
 from manipagents.trainers.config import (
+    CollectorConfig,
     ConfigError,
     EvalConfig,
     LoggingConfig,
@@ -75,6 +76,7 @@ __all__ = [
     "IRISConfig",
     "LoadedPolicy",
     "LoggingConfig",
+    "CollectorConfig",
     "ObservationConfig",
     "OfflineTrainer",
     "OnlineTrainer",

@@ -31,6 +31,7 @@ __all__ = [
     "TrainingConfig",
     "EvalConfig",
     "LoggingConfig",
+    "CollectorConfig",
     "algorithm_config_class",
     "apply_overrides",
     "config_to_dict",
@@ -166,6 +167,50 @@ class LoggingConfig:
     project: str = "manipagents"
 
 
+@dataclass
+class CollectorConfig:
+    """Where online trainers step their envs: TorchRL collectors in this process, in worker
+    processes, or on the machines of a Ray cluster (read by online algorithms only).
+
+    A collected batch holds the algorithm's `num_envs` envs whatever the backend: the
+    workers split them (`envs_per_worker = num_envs / num_workers`), so the learning
+    problem is the same on every backend and only where the envs step changes.
+
+    Attributes:
+        backend: `"local"` (one TorchRL `Collector` in the learner's process),
+            `"multiprocess"` (a `MultiSyncCollector`: one process per worker on this
+            machine) or `"ray"` (a `RayCollector`: one Ray actor per worker, on any node
+            of a Ray cluster; needs the `distributed` extra).
+        num_workers: collector workers; each steps its envs as one batched env. 1 with
+            `backend="local"`.
+        envs_per_worker: envs per worker; None splits the algorithm's `num_envs`
+            evenly. When set, `num_workers * envs_per_worker` must equal it.
+        address: the Ray cluster to join: None starts a Ray instance on this machine
+            only (bound to 127.0.0.1), `"auto"` joins the cluster that `ray start` runs on
+            this machine, `"HOST:PORT"` joins the cluster of that head node.
+        cpus_per_worker: CPUs Ray reserves for each worker (Ray only).
+    """
+
+    backend: Literal["local", "multiprocess", "ray"] = "local"
+    num_workers: int = 1
+    envs_per_worker: int | None = None
+    address: str | None = None
+    cpus_per_worker: float = 1.0
+
+    def __post_init__(self) -> None:
+        if self.num_workers < 1:
+            raise ConfigError(f"collector.num_workers must be at least 1, got {self.num_workers}")
+        if self.backend == "local" and self.num_workers != 1:
+            raise ConfigError(
+                f"collector.backend=local steps every env in the learner's process (one worker), got "
+                f"collector.num_workers={self.num_workers}: use collector.backend=multiprocess or ray for several"
+            )
+        if self.envs_per_worker is not None and self.envs_per_worker < 1:
+            raise ConfigError(f"collector.envs_per_worker must be at least 1 or none, got {self.envs_per_worker}")
+        if self.cpus_per_worker <= 0:
+            raise ConfigError(f"collector.cpus_per_worker must be positive, got {self.cpus_per_worker}")
+
+
 # --------------------------------------------------------------------------- algorithm sections
 
 
@@ -199,7 +244,7 @@ class TrainConfig:
         device: training device (`"cpu"`, `"cuda"`, `"cuda:1"`); None picks CUDA
             when available.
         output_dir / name: the run is written to `output_dir/name`.
-        observation / train / eval / logging: see their classes.
+        observation / train / eval / logging / collector: see their classes.
         algo: the algorithm's hyperparameters.
     """
 
@@ -217,6 +262,7 @@ class TrainConfig:
     train: TrainingConfig = field(default_factory=TrainingConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
+    collector: CollectorConfig = field(default_factory=CollectorConfig)
     algo: Any = field(default_factory=_default_algo)
 
     def __post_init__(self) -> None:

@@ -39,7 +39,6 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, TransformedEnv
 from tqdm.auto import tqdm
 
@@ -48,8 +47,9 @@ from manipagents.data.keys import feature_to_key, key_to_feature
 
 from .algorithms.gail_ppo import GAILPPOConfig, GAILPPOLosses, network_keys
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
+from .collectors import collected_batches, make_collector
 from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict
-from .evaluation import RolloutPolicy, evaluate, record_video
+from .evaluation import RolloutPolicy, record_video
 from .logging import TRAIN_KEY, RunLogger, write_video
 from .offline import (
     TrainResult,
@@ -70,11 +70,13 @@ __all__ = [
     "check_action_spec",
     "demonstration_buffer",
     "env_spec",
-    "make_collector",
+    "evaluate_stages",
     "make_curriculum",
     "make_online_eval_env",
     "make_training_env",
     "resume_online",
+    "stage_rates",
+    "standardize_networks",
     "train_online",
 ]
 
@@ -105,8 +107,10 @@ def make_curriculum(config: TrainConfig, source: Any):
     return DemoCurriculumReset.from_dataset(source, eps=algo.curriculum_eps, task=config.env)
 
 
-def make_training_env(config: TrainConfig, parts: AlgorithmParts, curriculum: Any, *, seed: int) -> EnvBase:
-    """`algo.num_envs` tasks stepped in one batched env (`[num_envs]`), fixed-length episodes.
+def make_training_env(
+    config: TrainConfig, parts: AlgorithmParts, curriculum: Any, *, seed: int, num_envs: int | None = None
+) -> EnvBase:
+    """`num_envs` tasks (default `algo.num_envs`) stepped in one batched env (`[num_envs]`), fixed-length episodes.
 
     Episodes end at `algo.episode_length` only (no termination at success, App. C), the
     task reward is `algo.reward`, the privileged state is emitted when the value reads
@@ -118,7 +122,7 @@ def make_training_env(config: TrainConfig, parts: AlgorithmParts, curriculum: An
     algo: GAILPPOConfig = config.algo
     extra = ("privileged",) if algo.value_input == "privileged" else ()
     create = functools.partial(
-        ManipulationTorchEnv, config.env, num_envs=algo.num_envs, reward=algo.reward, extra_obs=extra,
+        ManipulationTorchEnv, config.env, num_envs=num_envs or algo.num_envs, reward=algo.reward, extra_obs=extra,
         obs_mode="all" if config.obs_mode == "image" else config.obs_mode, terminate_on_success=False,
         curriculum=curriculum,
     )
@@ -202,19 +206,33 @@ def demonstration_buffer(config: TrainConfig, parts: AlgorithmParts, source: Any
     )
 
 
-def make_collector(config: TrainConfig, env_factory: EnvFactory, policy: Any, postproc: Any, *, total_frames: int):
-    """The collector of `config`: `[num_envs, K]` batches of `env_factory()`'s env scored by `postproc`.
+def standardize_networks(config: TrainConfig, parts: AlgorithmParts, spec: DataSpec, source: Any) -> None:
+    """Standardise the inputs of the discriminator, the policy and the value with the demonstrations' statistics.
 
-    The one place that picks the collector class (a local `Collector` here). Each batch is
-    a new TensorDict (`use_buffers=False`): a reused output buffer would carry the
-    previous batch's `("next", "reward_task")` into the next one, which `HybridReward`
-    would then take for the task reward.
+    Each network maps its (low-dim) inputs to `(x - mu) / sigma` with the per-feature
+    mean and floored std of the demonstration steps (buffers saved with the weights, so
+    a reloaded policy sees the same inputs). The privileged state of the value is
+    `qpos, qvel`, read from the stored simulator `state` (time, qpos, qvel, ...).
+
+    Raises:
+        DatasetError: the value reads the privileged state and the demonstrations store no `state`.
     """
-    algo: GAILPPOConfig = config.algo
-    return Collector(
-        env_factory, policy, frames_per_batch=algo.frames_per_batch, total_frames=total_frames, postproc=postproc,
-        split_trajs=False, use_buffers=False,
-    )
+    from manipagents.modules.actor_critic import PRIVILEGED_STATE_KEY, standardize_inputs
+
+    demos = source.as_tensordict()
+    discriminator = parts.loss.discriminator_loss.discriminator
+    discriminator.standardize(demos.select(*discriminator.in_keys))
+    standardize_inputs(parts.policy, demos)
+    value_samples = demos
+    if PRIVILEGED_STATE_KEY in spec.obs_shapes:
+        if "state" not in demos.keys():
+            raise DatasetError(
+                f"the demonstrations {getattr(source, 'root', '')} store no simulator 'state', from which the "
+                f"value's privileged state is standardised; record them with states, or set algo.value_input=observation"
+            )
+        (dim,) = spec.obs_shapes[PRIVILEGED_STATE_KEY]
+        value_samples = TensorDict({PRIVILEGED_STATE_KEY: demos.get("state")[..., 1 : 1 + dim]}, demos.batch_size)
+    standardize_inputs(parts.loss.ppo.critic_network, value_samples)
 
 
 # --------------------------------------------------------------------------- episode statistics
@@ -266,6 +284,56 @@ class EpisodeTracker:
                 self.task[i] = self.gail[i] = 0
                 self.stage[i], self.success[i] = 0, False
         return {f"episode/{k}": float(np.mean(v)) for k, v in ended.items() if v}
+
+
+# --------------------------------------------------------------------------- evaluation
+
+
+@torch.no_grad()
+def evaluate_stages(
+    env: EnvBase, policy: Any, num_rollouts: int, *, horizon: int, seed: int | None = None
+) -> tuple[EvalResult, torch.Tensor]:
+    """`num_rollouts` episodes of `policy` from `env`'s initial states, and the highest task stage of each.
+
+    Each round resets the batched `env` and steps it `horizon` times; an env's episode is
+    its steps up to its first `done` (horizon or success termination), so the return,
+    success, length and stage count that episode only. The stage tells how far a policy
+    that does not succeed got (Lift: 1 = the gripper reached the cube, App. C).
+
+    Returns:
+        The `EvalResult` and the `[num_rollouts]` highest stages.
+    """
+    if num_rollouts < 1:
+        raise ValueError(f"num_rollouts must be at least 1, got {num_rollouts}")
+    if seed is not None:
+        env.set_seed(seed)
+    returns, successes, lengths, stages = [], [], [], []
+    while sum(len(r) for r in returns) < num_rollouts:
+        nxt = env.rollout(horizon, policy, break_when_any_done=False).get("next")
+        steps = nxt.batch_size[-1]
+        done = nxt.get("done").reshape(-1, steps)
+        inside = (done.long().cumsum(-1) - done.long()) == 0  # up to and including the first done
+        returns.append((nxt.get("reward").reshape(-1, steps).double() * inside).sum(-1))
+        successes.append((nxt.get("success").reshape(-1, steps) & inside).any(-1))
+        stages.append((nxt.get("stage").reshape(-1, steps) * inside).amax(-1))
+        lengths.append(inside.sum(-1))
+    returns, successes, lengths, stages = (torch.cat(x)[:num_rollouts] for x in (returns, successes, lengths, stages))
+    result = EvalResult(
+        success_rate=float(successes.float().mean()), mean_return=float(returns.mean()),
+        mean_length=float(lengths.float().mean()), num_rollouts=num_rollouts,
+    )
+    return result, stages
+
+
+def stage_rates(stages: torch.Tensor, success_stage: int) -> dict[str, float]:
+    """`eval/stage` (mean highest stage) and `eval/stage_<k>_rate` (share of episodes reaching stage `k`, 1 to
+    `success_stage`) of the highest stages of `evaluate_stages`.
+
+    >>> stage_rates(torch.tensor([0, 1, 2, 1]), 2)
+    {'eval/stage': 1.0, 'eval/stage_1_rate': 0.75, 'eval/stage_2_rate': 0.25}
+    """
+    rates = {f"eval/stage_{k}_rate": float((stages >= k).float().mean()) for k in range(1, success_stage + 1)}
+    return {"eval/stage": float(stages.float().mean()), **rates}
 
 
 # --------------------------------------------------------------------------- the trainer
@@ -342,6 +410,7 @@ class OnlineTrainer:
         self.epoch = 0
         self.frames = 0
         self._eval_env: EnvBase | None = None
+        self._eval_stages = torch.zeros(0, dtype=torch.long)
 
     @property
     def num_batches(self) -> int:
@@ -361,15 +430,15 @@ class OnlineTrainer:
     def _collect_and_train(self, remaining: int) -> None:
         seed = derive_seed(self.config.seed, 6, self.epoch)
         collector = make_collector(
-            self.config, lambda: self.factories.training_env(seed=seed), self.parts.policy, self.losses.reward,
-            total_frames=remaining,
+            self.config, self.factories.training_env, self.parts.policy, self.losses.reward, total_frames=remaining,
+            seed=seed,
         )
         show = self.config.logging.progress
         bar = tqdm(total=self.num_batches * self.algo.frames_per_batch, initial=self.frames, disable=not show,
                    desc=self.config.run_name, unit="frame", dynamic_ncols=True)
         try:
             start = time.perf_counter()
-            for batch in collector:
+            for batch in collected_batches(collector, self.config):
                 collected = time.perf_counter()
                 metrics = self.train_batch(batch)
                 metrics["time/collect_s"], metrics["time/update_s"] = collected - start, time.perf_counter() - collected
@@ -446,7 +515,7 @@ class OnlineTrainer:
         evaluation = self.evaluate_policy() if self._evaluation_due() else None
         if evaluation is not None:
             metrics.update({"eval/success_rate": evaluation.success_rate, "eval/return": evaluation.mean_return,
-                            "eval/length": evaluation.mean_length})
+                            "eval/length": evaluation.mean_length, **stage_rates(self._eval_stages, self._success_stage())})
             bar.set_postfix(success=f"{evaluation.success_rate:.2f}", refresh=False)
         tags = self.selection.update(self.epoch, evaluation=evaluation)
         self.logger.log_epoch(self.epoch, metrics)
@@ -461,6 +530,10 @@ class OnlineTrainer:
             return False
         return self.epoch % every == 0 or self.epoch == self.num_batches
 
+    def _success_stage(self) -> int:
+        """The last stage of the task (read from the evaluation env's `stage` spec)."""
+        return int(self._eval_env.observation_spec["stage"].space.high.max())
+
     def rollout_policy(self) -> RolloutPolicy:
         return RolloutPolicy(self.parts.policy, deterministic=self.config.eval.deterministic)
 
@@ -473,8 +546,10 @@ class OnlineTrainer:
         seed_everything(derive_seed(cfg.seed, 3, self.epoch))
         self.parts.policy.eval()
         try:
-            result = evaluate(self._eval_env, self.rollout_policy(), cfg.eval.rollouts, max_steps=_episode_length(cfg),
-                              seed=derive_seed(cfg.seed, 4, self.epoch))
+            result, self._eval_stages = evaluate_stages(
+                self._eval_env, self.rollout_policy(), cfg.eval.rollouts, horizon=_episode_length(cfg),
+                seed=derive_seed(cfg.seed, 4, self.epoch),
+            )
             if cfg.eval.video and self.factories.video_env is not None and self.run_dir is not None:
                 self._write_video()
         finally:
@@ -639,6 +714,8 @@ def train_online(
     if checkpoint is None and config.train.init_weights is not None:
         parts.loss.load_state_dict(load_checkpoint(config.train.init_weights)["model"])
     demonstrations = demonstration_buffer(config, parts, source, seed=derive_seed(config.seed, 1))
+    if checkpoint is None and config.train.init_weights is None:  # else the statistics come with the weights
+        standardize_networks(config, parts, spec, source)
     curriculum = make_curriculum(config, source)
     factories = _factories(config, parts, curriculum)
     _check_envs(factories, spec)

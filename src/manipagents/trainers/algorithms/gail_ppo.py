@@ -25,7 +25,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Literal
 
-import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.utils import NestedKey
 from torchrl.objectives import LossModule, PPOLoss
@@ -292,7 +291,8 @@ def build_gail_ppo(config: TrainConfig, spec: DataSpec, source: Any = None) -> A
     """GAIL + PPO: recurrent policy, value, discriminator (and auxiliary head), one Adam each.
 
     `spec` describes the env's observations (every entry a network reads) and its action;
-    `source` (the demonstrations) is not needed to build the networks.
+    `source` (the demonstrations) is not needed to build the networks (the online trainer
+    standardises the discriminator's inputs with them, `Discriminator.standardize`).
     """
     from manipagents.losses import AuxiliaryStateLoss, GAILDiscriminatorLoss, HybridReward
 
@@ -378,4 +378,4 @@ def _presets() -> dict[str, Any]:
     }
 
 
-ALGORITHM = Algorithm("gail_ppo", GAILPPOConfig, build_gail_ppo, _presets())
+ALGORITHM = Algorithm("gail_ppo", GAILPPOConfig, build_gail_ppo, _presets(), online=True)

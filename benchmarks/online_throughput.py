@@ -1,0 +1,168 @@
+"""Online training throughput on every collector backend, against a plain gymnasium vector-env loop, in one run.
+
+Rows: the GAIL + PPO training loop (`train_online`, the `gail_ppo/low_dim/lift` preset:
+8 envs x K = 25 steps per batch, 10 PPO, 5 discriminator updates per batch, no evaluation)
+with `collector.backend` local (1 worker), multiprocess and ray (1 and 2 workers each,
+the 8 envs split between them). For each: collected env frames/s of the whole loop
+(collection + updates), frames/s of collection alone, and the share of wall time in
+collection and in the updates, from the trainer's own `time/collect_s` / `time/update_s`
+(the first batch, which warms the workers up, is left out; starting the workers is not
+timed). Scaling efficiency = 2 workers' rate / (2 x 1 worker's rate).
+
+The anchor: `gymnasium.vector.SyncVectorEnv` of 8 `manipagents/Lift-v0` envs stepped by
+the same policy network (LSTM, untrained), with the same observations (privileged state
+included) and staged reward, in a plain loop; the TorchRL rows are printed as a ratio of
+its frames/s. Every process uses one torch thread.
+
+    python benchmarks/online_throughput.py                     # ~3 minutes on 2 cores
+    python benchmarks/online_throughput.py --batches 20 --out benchmarks/results/online_throughput-DATE.txt
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+ROWS = [("local", 1), ("multiprocess", 1), ("multiprocess", 2), ("ray", 1), ("ray", 2)]
+
+
+def parse_args() -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batches", type=int, default=8, help="collected batches per row (the first is not timed)")
+    parser.add_argument("--episodes", type=int, default=10, help="generated demonstrations")
+    parser.add_argument("--backends", nargs="+", default=["local", "multiprocess", "ray"])
+    parser.add_argument("--out", type=Path, help="also write the output to this file")
+    return parser.parse_args()
+
+
+def base_config(dataset: Path, out: Path, batches: int):
+    from manipagents.trainers import apply_overrides, get_preset
+
+    config = apply_overrides(get_preset("gail_ppo/low_dim/lift"), [f"dataset={dataset}", f"output_dir={out}", "env=Lift"])
+    return apply_overrides(config, [
+        f"algo.total_frames={batches * config.algo.frames_per_batch}", "eval.every_epochs=0",
+        "logging.progress=false", "logging.plot=false", "train.num_threads=1",
+    ])
+
+
+def training_loop(config, source, backend: str, workers: int) -> dict[str, float]:
+    """Frames/s and time shares of `train_online` on `backend` with `workers` workers."""
+    from manipagents.trainers import apply_overrides
+    from manipagents.trainers.online import train_online
+
+    config = apply_overrides(config, [f"collector.backend={backend}", f"collector.num_workers={workers}",
+                                      f"name={backend}-{workers}"])
+    history = train_online(config, source=source).history[1:]
+    collect = sum(row["time/collect_s"] for row in history)
+    update = sum(row["time/update_s"] for row in history)
+    frames = len(history) * config.algo.frames_per_batch
+    return {"loop": frames / (collect + update), "collect": frames / collect,
+            "collect_share": collect / (collect + update), "update_share": update / (collect + update)}
+
+
+def gymnasium_loop(config, source, batches: int) -> float:
+    """Collected frames/s of a plain `SyncVectorEnv` loop with the same policy network (first batch untimed)."""
+    import gymnasium
+    import numpy as np
+    import torch
+    from tensordict import TensorDict
+
+    from manipagents.trainers.offline import build_parts
+    from manipagents.trainers.online import _episode_length, _probe_spec
+
+    algo = config.algo
+    parts = build_parts(config, _probe_spec(config), source, torch.device("cpu"))
+    policy = parts.policy
+    make = lambda: gymnasium.make(  # noqa: E731
+        "manipagents/Lift-v0", max_episode_steps=_episode_length(config), reward=algo.reward,
+        extra_obs=("privileged",), terminate_on_success=False,
+    )
+    envs = gymnasium.vector.SyncVectorEnv([make] * algo.num_envs)
+    n = algo.num_envs
+    obs, _ = envs.reset(seed=0)
+    memory = TensorDict({key: spec.zero().expand(n, *spec.shape).clone()  # the recurrent state, zero at the start
+                         for primer in policy.make_tensordict_primer().transforms for key, spec in primer.primers.items()}, [n])
+    is_init = torch.ones(n, 1, dtype=torch.bool)
+    start = None
+    with torch.no_grad():
+        for batch in range(batches):
+            if batch == 1:
+                start = time.perf_counter()
+            for _ in range(algo.window):
+                td = TensorDict({("observation", k): torch.from_numpy(np.asarray(v, dtype=np.float32))
+                                 for k, v in obs.items()}, [n])
+                td.update(memory)
+                td.set("is_init", is_init)
+                td = policy(td)
+                obs, _, terminated, truncated, _ = envs.step(td.get("action").numpy())
+                is_init = torch.from_numpy(terminated | truncated).unsqueeze(-1)
+                memory = td.get("next").select(*memory.keys())
+    envs.close()
+    return (batches - 1) * algo.frames_per_batch / (time.perf_counter() - start)
+
+
+def header(args: argparse.Namespace) -> list[str]:
+    import torch
+    import torchrl
+
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True).stdout.strip()
+    return [
+        f"# python {' '.join(sys.argv)}",
+        f"# {datetime.now(timezone.utc):%Y-%m-%dT%H:%M:%SZ}, commit {commit}{' plus uncommitted changes' if dirty else ''}; "
+        f"torch {torch.__version__}, torchrl {torchrl.__version__}, {os.cpu_count()} CPUs",
+        f"cpu capability {torch.backends.cpu.get_cpu_capability()}, load average {os.getloadavg()}",
+    ]
+
+
+def main() -> None:
+    args = parse_args()
+    from manipagents.data import load_lerobot
+    from manipagents.envs.collect import cached_demonstrations
+
+    lines = header(args)
+    print("\n".join(lines), flush=True)
+    source = load_lerobot(cached_demonstrations("Lift", "ph", args.episodes, seed=0))
+    with tempfile.TemporaryDirectory() as out:
+        config = base_config(source.root, Path(out), args.batches)
+        anchor = gymnasium_loop(config, source, args.batches)
+        results = {(b, w): training_loop(config, source, b, w) for b, w in ROWS if b in args.backends}
+    table = [
+        "",
+        f"GAIL + PPO on Lift ({config.algo.num_envs} envs x {config.algo.window} steps per batch, "
+        f"{config.algo.ppo_updates} PPO + {config.algo.discriminator_updates} discriminator updates per batch, "
+        f"{args.batches - 1} timed batches)",
+        f"{'row':34s} {'frames/s':>9s} {'ratio':>6s} {'collect frames/s':>17s} {'ratio':>6s} {'collect':>8s} {'update':>7s}",
+        f"{'gymnasium SyncVectorEnv + policy':34s} {anchor:9.1f} {1.0:6.2f} {anchor:17.1f} {1.0:6.2f} {1.0:8.0%} {0.0:7.0%}",
+    ]
+    for (backend, workers), r in results.items():
+        table.append(
+            f"{f'{backend}, {workers} worker' + ('s' if workers > 1 else ''):34s} {r['loop']:9.1f} {r['loop'] / anchor:6.2f} "
+            f"{r['collect']:17.1f} {r['collect'] / anchor:6.2f} {r['collect_share']:8.0%} {r['update_share']:7.0%}"
+        )
+    table.append("ratios: over the gymnasium loop; collect / update: shares of the training loop's wall time")
+    for backend in ("multiprocess", "ray"):
+        if (backend, 1) in results and (backend, 2) in results:
+            one, two = results[backend, 1], results[backend, 2]
+            table.append(
+                f"scaling efficiency {backend}: loop {two['loop'] / (2 * one['loop']):.2f}, "
+                f"collection {two['collect'] / (2 * one['collect']):.2f} (2 workers' rate / 2 x 1 worker's)"
+            )
+    table.append(f"load average at the end {os.getloadavg()}")
+    print("\n".join(table))
+    if args.out is not None:
+        args.out.write_text("\n".join(lines + table) + "\n")
+
+
+if __name__ == "__main__":
+    main()
