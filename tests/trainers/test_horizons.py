@@ -1,5 +1,7 @@
 """One horizon table: the trainers' rollouts and the envs' episodes end at the same step."""
 
+from types import SimpleNamespace
+
 import pytest
 from torchrl.envs import StepCounter
 
@@ -18,9 +20,9 @@ def _max_steps(env) -> int:
 @pytest.mark.parametrize("dataset_type", ["ph", "mh", "mg"])
 def test_trainer_and_env_horizons_agree(task, dataset_type):
     config = apply_overrides(TrainConfig(), [f"env={task}", f"dataset_type={dataset_type}"])
-    trainer = OfflineTrainer(config, parts=None, spec=None, train_buffer=None)
+    trainer = SimpleNamespace(config=config)  # the trainer's horizon reads only its config
     expected = HORIZONS[task].get(dataset_type, HORIZONS[task]["ph"])
-    assert trainer.horizon == rollout_horizon(task, dataset_type) == expected
+    assert OfflineTrainer.horizon.fget(trainer) == rollout_horizon(task, dataset_type) == expected
     assert _max_steps(make_env(task, dataset_type=dataset_type)) == expected
 
 

@@ -15,6 +15,11 @@ FIXTURE = Path(__file__).parent / "fixtures" / "presets_before_relayout.json"
 # Options removed since the fixture was recorded because nothing read them: the
 # deterministic BC loss always weighs its main term by 1 (`BCConfig.l2_weight`).
 REMOVED = (("algo", "l2_weight"), ("algo", "actor", "l2_weight"))
+# Sections added since, with the value every recorded preset now has: how an online
+# algorithm collects (the offline algorithms never read it).
+ADDED = {
+    "collector": {"backend": "local", "num_workers": 1, "envs_per_worker": None, "address": None, "cpus_per_worker": 1.0},
+}
 
 
 def _recorded() -> dict[str, dict]:
@@ -26,6 +31,7 @@ def _recorded() -> dict[str, dict]:
                 node = node.get(part) if isinstance(node, dict) else None
             if isinstance(node, dict):
                 node.pop(path[-1], None)
+        config.update(copy.deepcopy(ADDED))
     return presets
 
 
