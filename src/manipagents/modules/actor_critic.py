@@ -31,6 +31,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 
 import torch
+from tensordict import TensorDictBase
 from tensordict.nn import (
     AddStateIndependentNormalScale,
     InteractionType,
@@ -53,8 +54,9 @@ __all__ = [
     "EncodedMLP",
     "GaussianPolicyHead",
     "make_ppo_policy",
-    "make_state_value",
     "make_privileged_value",
+    "make_state_value",
+    "standardize_inputs",
 ]
 
 PRIVILEGED_STATE_KEY: tuple[str, str] = ("observation", "privileged_state")
@@ -69,13 +71,26 @@ def _tanh_mlp(in_features: int, out_features: int, hidden_dims: Sequence[int], *
 
 
 class EncodedMLP(nn.Module):
-    """`ObservationEncoder` followed by a tanh MLP: observations → `MLP(encoder(obs))`.
+    """`ObservationEncoder` followed by a tanh MLP on standardised features: `MLP((encoder(obs) - mu) / sigma)`.
+
+    `mu` and `sigma` are buffers (saved with the weights), the identity until
+    `standardize` sets them from samples, e.g. the demonstrations: positions vary by
+    centimetres, and raw they barely move a tanh MLP at its default initialisation
+    (standard PPO practice normalises the observations).
 
     Args:
         encoder: flattens and concatenates the observations (and encodes images).
         out_features: output size.
         hidden_dims: hidden layer sizes of the MLP.
         last_tanh: apply tanh to the output too (features), or not (a value).
+
+    Examples:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> net = EncodedMLP(ObservationEncoder({"x": (2,)}), 1, (4,), last_tanh=False)
+        >>> net.standardize(TensorDict(x=torch.tensor([[1.0, 10.0], [3.0, 30.0]]), batch_size=[2]))
+        >>> net.input_loc.tolist(), net.input_scale.tolist()
+        ([2.0, 20.0], [1.4142135381698608, 14.142135620117188])
     """
 
     def __init__(
@@ -85,9 +100,50 @@ class EncodedMLP(nn.Module):
         self.encoder = encoder
         self.mlp = _tanh_mlp(encoder.out_dim, out_features, hidden_dims, last_tanh=last_tanh)
         self.out_features = out_features
+        self.register_buffer("input_loc", torch.zeros(encoder.out_dim))
+        self.register_buffer("input_scale", torch.ones(encoder.out_dim))
+
+    @property
+    def reads_images(self) -> bool:
+        """Whether the encoder has an image trunk (whose learnt features are not standardised)."""
+        return bool(self.encoder.image_keys)
+
+    @torch.no_grad()
+    def standardize(self, samples: TensorDictBase, *, min_scale: float = 1e-2) -> None:
+        """`mu = mean(x)`, `sigma = max(std(x), min_scale)` of the encoded low-dim features of `samples`.
+
+        The floor keeps near-constant features (a resting cube's tilt) from turning
+        numerical noise into large inputs.
+
+        Raises:
+            ValueError: the encoder reads images, or `samples` has fewer than 2 entries.
+            KeyError: `samples` lacks an entry the encoder reads (named).
+        """
+        if self.reads_images:
+            raise ValueError("standardize needs a low-dim encoder; this one reads images (their features are learnt)")
+        missing = [key for key in self.encoder.in_keys if key not in samples.keys(True, True)]
+        if missing:
+            raise KeyError(f"cannot standardise the inputs: the samples lack {missing}")
+        flat = samples.select(*self.encoder.in_keys).reshape(-1)
+        if flat.numel() < 2:
+            raise ValueError(f"standardising needs at least 2 samples, got {flat.numel()}")
+        x = self.encoder(*(flat.get(key) for key in self.encoder.in_keys))
+        self.input_loc.copy_(x.mean(0))
+        self.input_scale.copy_(x.std(0).clamp_min(min_scale))
 
     def forward(self, *obs: torch.Tensor) -> torch.Tensor:
-        return self.mlp(self.encoder(*obs))
+        return self.mlp((self.encoder(*obs) - self.input_loc) / self.input_scale)
+
+
+def standardize_inputs(network: nn.Module, samples: TensorDictBase, *, min_scale: float = 1e-2) -> int:
+    """Standardise every low-dim `EncodedMLP` inside `network` (a policy or a value) with `samples`.
+
+    Returns the number of standardised MLPs (image trunks are left as they are).
+    """
+    mlps = [m for m in network.modules() if isinstance(m, EncodedMLP) and not m.reads_images]
+    for mlp in mlps:
+        mlp.standardize(samples, min_scale=min_scale)
+    return len(mlps)
 
 
 class _Concat(nn.Module):
