@@ -1,0 +1,62 @@
+"""Repeat one learning test of `tests/trainers/test_learning.py` on another seed and float path.
+
+    MUJOCO_GL=egl python docs/scripts/learning_test_seeds.py bc_rnn --seed 3 --mkldnn off
+
+Runs the test's own `<name>_scores` (or `<name>_gaps`) function, on the same scripted
+Lift dataset (collected once into the cache), with one torch thread and oneDNN on or off
+(`torch.backends.mkldnn.enabled`), and appends one JSON line to `--out`: the test, seed,
+float path, the scores, the wall time, the CPU capability and load, and the commit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[2]
+RECIPES = {"bcq": "mg", "cql": "mg"}  # the rest train on proficient demonstrations
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("name", help="test function stem: bc, bc_rnn, hbc, iris, bcq (scores) or cql (gaps)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--mkldnn", choices=("on", "off"), default="on", help="oneDNN kernels on or off")
+    parser.add_argument("--runs", type=Path, default=Path("runs/learning_tests"), help="where the run folders go")
+    parser.add_argument("--out", type=Path, default=ROOT / "docs" / "results" / "learning_tests.jsonl")
+    args = parser.parse_args()
+
+    torch.set_num_threads(1)
+    torch.backends.mkldnn.enabled = args.mkldnn == "on"
+    sys.path.insert(0, str(ROOT))
+    from manipagents.envs.collect import cached_demonstrations
+    from manipagents.trainers.provenance import git_state
+    from tests.trainers import test_learning
+
+    run = getattr(test_learning, f"{args.name}_scores", None) or getattr(test_learning, f"{args.name}_gaps")
+    dataset = cached_demonstrations("Lift", RECIPES.get(args.name, "ph"), 100)
+    start = time.time()
+    scores = run(dataset, args.runs / f"{args.name}-s{args.seed}-mkldnn_{args.mkldnn}", args.seed)
+    record = {
+        "test": args.name,
+        "seed": args.seed,
+        "mkldnn": args.mkldnn,
+        "scores": scores,
+        "seconds": round(time.time() - start, 1),
+        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "load_average": os.getloadavg(),
+        "code": git_state(ROOT),
+    }
+    print(json.dumps(record), flush=True)
+    with args.out.open("a") as handle:
+        handle.write(json.dumps(record) + "\n")
+
+
+if __name__ == "__main__":
+    main()
