@@ -22,11 +22,11 @@ The script reads top to bottom, with no trainer class:
     python examples/compose_losses.py                      # a few minutes on a CPU
     python examples/compose_losses.py --steps 4000 --rollouts 50
 
-On the default 100 proficient Lift demonstrations and 3,000 steps, one run gave 85%
-success for the actor alone and 40% for the critic-ranked policy (20 rollouts): on
-data where every demonstration succeeds, a critic trained on sparse rewards ranks the
-actor's own modes no better than their weights do — the paper's finding that
-value-based selection pays off on suboptimal (MG) data, not on proficient data.
+The paper finds that value-based selection pays off on suboptimal (MG) data, not on
+proficient data: where every demonstration succeeds, a critic trained on sparse rewards
+has little to rank the actor's own modes by. The script prints both success rates on
+the same initial states; compare them on the default proficient data and on
+`--dataset` MG data.
     python examples/compose_losses.py --dataset PATH --env Lift
 
 With no ``--dataset``, a proficient-operator (``ph``) low-dim Lift dataset is generated

@@ -1,20 +1,28 @@
 """Run the robomimic study's comparison on our simulated datasets and tabulate it.
 
-For every algorithm × dataset × seed, the ``<algorithm>/<obs mode>/<type>`` preset (the
+For every algorithm × dataset × seed, the `<algorithm>/<obs mode>/<type>` preset (the
 paper's hyperparameter tables) is trained with a CPU-sized version of the App. B.2
 protocol (N epochs × M gradient steps, R rollouts every E epochs). As in the paper, a
-run scores the maximum success rate over its evaluations, and a cell reports the mean ±
-std over seeds. The table (markdown) and every run's numbers (JSON) are written to
-``--out``.
+run scores the maximum success rate over its periodic evaluations, and a cell reports the
+mean ± population standard deviation (`statistics.pstdev`) over seeds.
+
+Each run's record goes to `--out/<algorithm>-<dataset>-s<seed>.json`: the study's
+command next to the run folder's `run.json` (the run's command, resolved config, dataset
+recipe version, commit, versions, machine and every evaluation; see
+`manipagents.trainers.provenance`). The table is computed from those files only and
+written to `--out/<algorithms>_<datasets>.md`; `--tabulate` recomputes it from record
+files or folders. A cell uses its run records; older result lists that hold scores only
+fill the cells without any, marked †. Run folders go to `--runs`.
 
     python examples/reproduce_study.py --algorithms bc,bc_rnn --datasets lift_ph,lift_mh
     python examples/reproduce_study.py --algorithms bc_rnn,hbc,iris --datasets can_paired --jobs 2
     python examples/reproduce_study.py --epochs 60 --steps-per-epoch 50 train.batch_size=64  # every run
     python examples/reproduce_study.py --algorithms bc,bcq bc:algo.lr=1e-3  # only the BC runs
     python examples/reproduce_study.py --algorithms bc_rnn --obs-mode image observation.crop_size=null
+    python examples/reproduce_study.py --tabulate docs/results/lift_study --algorithms bc,bc_rnn,cql --datasets lift_ph,lift_mh,lift_mg
 
-Datasets are generated once by the scripted demonstrators (``<task>_<recipe>``, recipes
-``ph``, ``mh``, ``mg``, ``paired``) and reused from the cache.
+Datasets are generated once by the scripted demonstrators (`<task>_<recipe>`, recipes
+`ph`, `mh`, `mg`, `paired`) and reused from the cache.
 """
 
 from __future__ import annotations
@@ -22,25 +30,33 @@ from __future__ import annotations
 import argparse
 import json
 import statistics
+import sys
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any
 
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.trainers import add_budget_arguments, budget_overrides
+from manipagents.trainers.provenance import read_run_record
 
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
 # the paper uses the PH hyperparameters for its Can-Paired dataset's proficient operator
 PRESET_TYPE = {"ph": "ph", "mh": "mh", "mg": "mg", "paired": "ph"}
+ALGORITHM_LABELS = {
+    "bc": "BC", "bc_rnn": "BC-RNN", "bcq": "BCQ", "cql": "CQL", "hbc": "HBC", "iris": "IRIS",
+    "bcq (rollout_perturbation=false)": "BCQ, actor in the target only",
+}
+LEGACY_MARK = "†"
 
 
 def dataset_path(name: str, episodes: int, obs_mode: str = "low_dim") -> Path:
-    """Generate (once) and return the dataset ``<task>_<recipe>`` (with cameras for ``image``)."""
+    """Generate (once) and return the dataset `<task>_<recipe>` (with cameras for `image`)."""
     task, recipe = name.split("_")
     return cached_demonstrations(TASKS[task], recipe, episodes, obs_mode=obs_mode)
 
 
 def overrides_for(algorithm: str, overrides: list[str]) -> list[str]:
-    """The overrides that apply to ``algorithm``: unprefixed ones and ``<algorithm>:key=value``."""
+    """The overrides that apply to `algorithm`: unprefixed ones and `<algorithm>:key=value`."""
     selected = []
     for override in overrides:
         prefix, sep, rest = override.partition(":")
@@ -52,7 +68,7 @@ def overrides_for(algorithm: str, overrides: list[str]) -> list[str]:
 
 
 def run_one(job: dict) -> dict:
-    """Train one (algorithm, dataset, seed) run in this process; return its scores."""
+    """Train one (algorithm, dataset, seed) run in this process; write and return its record."""
     import torch
 
     from manipagents.trainers import apply_overrides, get_preset, train
@@ -67,75 +83,151 @@ def run_one(job: dict) -> dict:
             *job["budget"],
             "train.num_threads=1",
             "logging.progress=false",
-            f"output_dir={job['out'] / 'runs'}",
+            f"output_dir={job['runs']}",
             f"name={job['algorithm']}-{job['dataset']}-s{job['seed']}",
             *overrides_for(job["algorithm"], job["overrides"]),
         ],
     )
     result = train(config)
-    evaluations = result.selection.evaluations
-    tagged = result.selection.epochs()
-    # the paper's score: the best of the periodic evaluations (not the extra evaluation
-    # of the lowest-validation-loss checkpoint made at the end)
-    periodic = [e.success_rate for epoch, e in evaluations.items() if epoch % job["eval_every"] == 0]
-    return {
+    record = {
         **{k: job[k] for k in ("algorithm", "dataset", "seed")},
-        "max_success": max(periodic),
-        "selected": {
-            tag: evaluations[epoch].success_rate for tag, epoch in tagged.items() if epoch in evaluations
-        },
-        "curve": {int(epoch): e.success_rate for epoch, e in sorted(evaluations.items())},
+        "study_command": job["command"],
         "run_dir": str(result.run_dir),
+        "run": read_run_record(result.run_dir),
     }
+    path = job["out"] / f"{job['algorithm']}-{job['dataset']}-s{job['seed']}.json"
+    path.write_text(json.dumps(record, indent=1) + "\n")
+    return record
 
 
-def table(results: list[dict], algorithms: list[str], datasets: list[str]) -> str:
-    """Markdown table: datasets × algorithms, mean ± std (over seeds) of the max success rate."""
-    lines = ["| dataset | " + " | ".join(algorithms) + " |", "|---|" + "---|" * len(algorithms)]
+def curve(record: dict[str, Any]) -> dict[int, float]:
+    """Success rate at every evaluated epoch of a run record (older score lists: their `curve`)."""
+    if "run" not in record:
+        return {int(epoch): rate for epoch, rate in record["curve"].items()}
+    evaluations = record["run"]["scores"]["evaluations"]
+    return {int(epoch): e["success_rate"] for epoch, e in sorted(evaluations.items(), key=lambda item: int(item[0]))}
+
+
+def max_success(record: dict[str, Any]) -> float:
+    """The paper's score: the best of the periodic evaluations (every `eval.every_epochs`
+    epochs), not the extra evaluation of the lowest-validation-loss checkpoint at the end."""
+    if "run" not in record:
+        return record["max_success"]
+    every = record["run"]["config"]["eval"]["every_epochs"]
+    periodic = [rate for epoch, rate in curve(record).items() if epoch % every == 0]
+    if not periodic:
+        raise ValueError(f"{record['run_dir']}: no periodic evaluation (every {every} epochs) in its run record")
+    return max(periodic)
+
+
+def load_records(paths: list[Path]) -> list[dict[str, Any]]:
+    """Run records from record files, folders of them, or older JSON lists of scores."""
+    records = []
+    for path in paths:
+        files = sorted(path.glob("*.json")) if path.is_dir() else [path]
+        for file in files:
+            data = json.loads(file.read_text())
+            records.extend(data if isinstance(data, list) else [data])
+    return records
+
+
+def cell_runs(records: list[dict], algorithm: str, dataset: str) -> list[dict]:
+    """The records of one cell: its run records, or, where it has none, older scores-only results."""
+    runs = [r for r in records if r["algorithm"] == algorithm and r["dataset"] == dataset]
+    recorded = [r for r in runs if "run" in r]
+    return recorded or runs
+
+
+def dataset_label(name: str) -> str:
+    """`lift_ph` -> `Lift (PH)`, `can_paired` -> `Can (Paired)`."""
+    task, _, recipe = name.partition("_")
+    return f"{task.capitalize()} ({recipe.upper() if len(recipe) == 2 else recipe.capitalize()})" if recipe else name
+
+
+def table(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
+    """Markdown table: datasets × algorithms, mean ± population std (over seeds) of the max
+    success rate (%); a cell of scores-only results of an older run is marked †."""
+    header = [ALGORITHM_LABELS.get(a, a) for a in algorithms]
+    lines = ["| dataset | " + " | ".join(header) + " |", "|---|" + "---|" * len(algorithms)]
     for dataset in datasets:
         cells = []
         for algorithm in algorithms:
-            scores = [100 * r["max_success"] for r in results if r["algorithm"] == algorithm and r["dataset"] == dataset]
-            if not scores:
+            runs = cell_runs(records, algorithm, dataset)
+            if not runs:
                 cells.append("–")
                 continue
-            std = statistics.pstdev(scores) if len(scores) > 1 else 0.0
-            cells.append(f"{statistics.mean(scores):.1f} ± {std:.1f} (n={len(scores)})")
-        lines.append(f"| {dataset} | " + " | ".join(cells) + " |")
+            scores = [100 * max_success(r) for r in runs]
+            mark = LEGACY_MARK if any("run" not in r for r in runs) else ""
+            cells.append(f"{statistics.mean(scores):.1f} ± {statistics.pstdev(scores):.1f} (n={len(scores)}){mark}")
+        lines.append(f"| {dataset_label(dataset)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
+
+
+def per_seed(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
+    """Markdown table of each run's max success rate (%), seeds in increasing order."""
+    lines = ["| dataset | " + " | ".join(ALGORITHM_LABELS.get(a, a) for a in algorithms) + " |",
+             "|---|" + "---|" * len(algorithms)]
+    for dataset in datasets:
+        cells = []
+        for algorithm in algorithms:
+            runs = sorted(cell_runs(records, algorithm, dataset), key=lambda r: r["seed"])
+            cells.append(" / ".join(f"{100 * max_success(r):.0f}" for r in runs) or "–")
+        lines.append(f"| {dataset_label(dataset)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def tables(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
+    """The mean ± std table and the per-seed table, with the legend of †."""
+    text = f"{table(records, algorithms, datasets)}\n\nPer seed:\n\n{per_seed(records, algorithms, datasets)}"
+    if any("run" not in r for a in algorithms for d in datasets for r in cell_runs(records, a, d)):
+        text += f"\n\n{LEGACY_MARK} scores-only results of an older run (no command, config, dataset version or commit recorded)."
+    return text
+
+
+def _order(records: list[dict], key: str, given: str | None) -> list[str]:
+    return given.split(",") if given else list(dict.fromkeys(r[key] for r in records))
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--algorithms", default="bc,bc_rnn", help="comma-separated preset algorithms")
-    parser.add_argument("--datasets", default="lift_ph,lift_mh", help="comma-separated <task>_<recipe>")
+    parser.add_argument("--algorithms", help="comma-separated preset algorithms (default: bc,bc_rnn; with --tabulate: all)")
+    parser.add_argument("--datasets", help="comma-separated <task>_<recipe> (default: lift_ph,lift_mh; with --tabulate: all)")
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per generated dataset")
     parser.add_argument("--obs-mode", default="low_dim", choices=("low_dim", "image"), help="preset family and data")
     add_budget_arguments(parser, epochs=20, steps_per_epoch=100, eval_every=5, rollouts=20)
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
-    parser.add_argument("--out", type=Path, default=Path("results"))
+    parser.add_argument("--out", type=Path, default=Path("results"), help="where the run records and the table go")
+    parser.add_argument("--runs", type=Path, default=Path("runs/study"), help="where the run folders go")
+    parser.add_argument("--tabulate", type=Path, nargs="+", metavar="PATH",
+                        help="train nothing: print the tables of these record files or folders")
     parser.add_argument("overrides", nargs="*", help="key=value config overrides for every run, or algorithm:key=value for one algorithm's runs")
     args = parser.parse_intermixed_args()  # overrides may come before and after options
 
-    algorithms, datasets = args.algorithms.split(","), args.datasets.split(",")
+    if args.tabulate:
+        records = load_records(args.tabulate)
+        print(tables(records, _order(records, "algorithm", args.algorithms), _order(records, "dataset", args.datasets)))
+        return
+    algorithms = (args.algorithms or "bc,bc_rnn").split(",")
+    datasets = (args.datasets or "lift_ph,lift_mh").split(",")
     args.out.mkdir(parents=True, exist_ok=True)
     paths = {name: dataset_path(name, args.episodes, args.obs_mode) for name in datasets}
     jobs = [
         {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "budget": budget_overrides(args),
-         "eval_every": args.eval_every, "out": args.out, "obs_mode": args.obs_mode, "overrides": args.overrides}
+         "out": args.out, "runs": args.runs, "obs_mode": args.obs_mode, "overrides": args.overrides,
+         "command": [Path(sys.executable).name, *sys.argv]}
         for d in datasets for a in algorithms for s in args.seeds.split(",")
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
-        results = list(pool.map(run_one, jobs))
-    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}" + ("_image" if args.obs_mode == "image" else "")
-    (args.out / f"{stem}.json").write_text(json.dumps(results, indent=1))
-    markdown = table(results, algorithms, datasets)
+        list(pool.map(run_one, jobs))
+    records = load_records([args.out / f"{j['algorithm']}-{j['dataset']}-s{j['seed']}.json" for j in jobs])
     protocol = (f"{args.obs_mode} observations, N={args.epochs} epochs × M={args.steps_per_epoch} steps, R={args.rollouts} rollouts every "
                 f"E={args.eval_every} epochs, {args.episodes}-episode datasets, seeds {args.seeds}"
                 + (f", overrides: {' '.join(args.overrides)}" if args.overrides else ""))
-    (args.out / f"{stem}.md").write_text(f"Max success rate (%) over training; {protocol}.\n\n{markdown}\n")
-    print(f"\n{protocol}\n{markdown}")
+    text = tables(records, algorithms, datasets)
+    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}" + ("_image" if args.obs_mode == "image" else "")
+    (args.out / f"{stem}.md").write_text(f"Max success rate (%) over training, mean ± population std over seeds; {protocol}.\n\n{text}\n")
+    print(f"\n{protocol}\n{text}")
 
 
 if __name__ == "__main__":

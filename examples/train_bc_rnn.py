@@ -18,8 +18,9 @@ robomimic found the two equivalent at full length, but in a short run the 1e-4 f
 spends the steps on near-constant action dimensions) and rollouts that act with the
 most likely GMM mode (``--sample-modes`` for robomimic's low-noise sampling). It
 evaluates rollouts as it goes and ends with the table of the best-success,
-lowest-validation-loss and last checkpoints (robomimic Sec. 4.5). On scripted Lift
-demonstrations this reaches 95-100% success (3 seeds). The run folder holds the
+lowest-validation-loss and last checkpoints (robomimic Sec. 4.5). Success rates of
+BC-RNN on scripted Lift data, each with its run record, are in docs/robomimic-study.md
+(records in docs/results/). The run folder holds the
 checkpoints, CSV logs, the learning curves and, when MuJoCo can render offscreen,
 rollout videos.
 """

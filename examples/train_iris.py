@@ -17,9 +17,8 @@ folder holds the checkpoints, the logs (CSV files, or the backend chosen with
 `--logger`), the learning curves and, when MuJoCo can render offscreen, a video of the
 first rollout of every evaluation; the trainer's report names the best-success one.
 
-The default budget is 1,500 gradient steps (the paper's protocol is 200,000). On the
-60-episode MH Lift dataset one seed reached 10% success after 600 and 1,200 steps, 40%
-after 1,800 and 60% after 2,400 (10 rollouts of at most 200 steps each).
+The default budget is 1,500 gradient steps (the paper's protocol is 200,000). The run
+folder's `run.json` records its command, config, dataset recipe, commit and scores.
 """
 
 from __future__ import annotations

@@ -1,18 +1,21 @@
 """Plot the study's learning curves: success rate against gradient steps, mean over seeds.
 
-    python docs/scripts/plot_study.py docs/results/offline_rl_lift.json --steps-per-epoch 50
+    python docs/scripts/plot_study.py docs/results/lift_study docs/results/offline_rl_lift.json --name offline_rl_lift
 
-Reads the per-run results that ``examples/reproduce_study.py`` writes (a JSON list of
-runs with ``algorithm``, ``dataset``, ``seed`` and ``curve``: epoch -> success rate)
-and draws one panel per dataset, one line per algorithm (mean over seeds, the band
-between the lowest and highest seed; bars with the seeds' range when every run has one
-evaluation) into ``docs/images/study-<file stem>.png``.
+Reads the run records that `examples/reproduce_study.py` writes (folders of
+`<algorithm>-<dataset>-s<seed>.json`, each with its run's `run.json`), or older JSON
+lists of scores (`algorithm`, `dataset`, `seed`, `curve`: epoch -> success rate), with
+the study script's own loader, and draws one panel per dataset, one line per algorithm
+(mean over seeds, the band between the lowest and highest seed; bars with the seeds'
+range when every run has one evaluation) into `docs/images/study-<name>.png`. Gradient
+steps come from each record's `train.steps_per_epoch` (`--steps-per-epoch` for the
+older lists).
 """
 
 from __future__ import annotations
 
 import argparse
-import json
+import runpy
 from collections import defaultdict
 from pathlib import Path
 
@@ -23,6 +26,13 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 IMAGES = Path(__file__).resolve().parents[1] / "images"
+STUDY = runpy.run_path(str(Path(__file__).resolve().parents[2] / "examples" / "reproduce_study.py"), run_name="study")
+
+
+def steps_curve(run: dict, steps_per_epoch: int) -> dict[int, float]:
+    """Gradient steps -> success rate of one run (`steps_per_epoch` for records without a config)."""
+    per_epoch = run["run"]["config"]["train"]["steps_per_epoch"] if "run" in run else steps_per_epoch
+    return {epoch * per_epoch: rate for epoch, rate in STUDY["curve"](run).items()}
 
 
 def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
@@ -35,17 +45,16 @@ def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
         curves: dict[str, list[dict]] = defaultdict(list)
         for run in runs:
             if run["dataset"] == dataset:
-                curves[run["algorithm"]].append({int(epoch): rate for epoch, rate in run["curve"].items()})
+                curves[run["algorithm"]].append(steps_curve(run, steps_per_epoch))
         single = all(len(seed) == 1 for seeds in curves.values() for seed in seeds)
         for index, (algorithm, seeds) in enumerate(curves.items()):
-            epochs = sorted(set.intersection(*(set(seed) for seed in seeds)))
-            values = 100 * np.array([[seed[epoch] for epoch in epochs] for seed in seeds])
+            steps = sorted(set.intersection(*(set(seed) for seed in seeds)))
+            values = 100 * np.array([[seed[step] for step in steps] for seed in seeds])
             if single:  # one evaluation per run: bars with the seeds' range
                 mean = values.mean()
                 axis.bar(index, mean, color=colours[algorithm], yerr=[[mean - values.min()], [values.max() - mean]],
                          capsize=4)
                 continue
-            steps = np.array(epochs) * steps_per_epoch
             axis.plot(steps, values.mean(0), marker="o", color=colours[algorithm], label=algorithm)
             axis.fill_between(steps, values.min(0), values.max(0), color=colours[algorithm], alpha=0.15)
         axis.set_title(dataset)
@@ -65,12 +74,13 @@ def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("results", type=Path, help="a reproduce_study.py results JSON")
-    parser.add_argument("--steps-per-epoch", type=int, default=50, help="M of the runs")
+    parser.add_argument("results", type=Path, nargs="+", help="reproduce_study.py record folders or files")
+    parser.add_argument("--name", help="image name: docs/images/study-<name>.png (default: the first path's stem)")
+    parser.add_argument("--steps-per-epoch", type=int, default=50, help="M of the older score lists")
     parser.add_argument("--title", default="success rate during training (mean over seeds, min-max band)")
     args = parser.parse_args()
-    figure = plot(json.loads(args.results.read_text()), args.steps_per_epoch, args.title)
-    out = IMAGES / f"study-{args.results.stem}.png"
+    figure = plot(STUDY["load_records"](args.results), args.steps_per_epoch, args.title)
+    out = IMAGES / f"study-{args.name or args.results[0].stem}.png"
     figure.savefig(out, dpi=110)
     print(f"wrote {out}")
 

@@ -1,10 +1,11 @@
-"""``examples/action_dropping.py`` on a tiny budget: two datasets, a fine-tuned policy, the table."""
+"""`examples/action_dropping.py` on a tiny budget: three datasets, fine-tuned policies, per-seed records, the table."""
 
 from __future__ import annotations
 
 import json
 import os
 import re
+import runpy
 import subprocess
 import sys
 from pathlib import Path
@@ -20,6 +21,7 @@ def test_action_dropping_example_fine_tunes_and_tabulates(tmp_path):
     command = [
         sys.executable, str(EXAMPLE), "--episodes", "4", "--steps", "100", "--finetune-steps", "50",
         "--rollouts", "2", "--horizon", "20", "--eval-p", "0,0.5", "--threads", "1", "--out", str(tmp_path / "runs"),
+        "--results", str(tmp_path / "results"),
     ]
     result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
@@ -30,3 +32,16 @@ def test_action_dropping_example_fine_tunes_and_tabulates(tmp_path):
     (tuned,) = (tmp_path / "runs" / "bc-dropping-s0").iterdir()
     config = json.loads((tuned / "config.json").read_text())
     assert config["train"]["init_weights"].endswith("best_valid.pt") and "bc-s0" in config["train"]["init_weights"]
+
+    record = json.loads((tmp_path / "results" / "s0.json").read_text())
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["s0.json"]
+    assert record["command"][1:] == command[1:] and record["evaluation"]["rollouts"] == 2
+    for label, policy in record["policies"].items():
+        assert list(policy["success"]) == ["0", "0.5"] and all(0.0 <= v <= 1.0 for v in policy["success"].values())
+        run = json.loads((Path(policy["checkpoint"]).parents[1] / "run.json").read_text())
+        assert policy["run"] == run and run["ended"] is not None
+    assert record["policies"]["fine-tuned with dropping"]["run"]["dataset"]["action_dropping"] == 0.5
+    assert record["policies"]["fine-tuned on clean data"]["run"]["dataset"]["seed"] == 1
+    # the printed table is the one computed from the record file alone
+    example = runpy.run_path(str(EXAMPLE), run_name="action_dropping")
+    assert result.stdout.rstrip().endswith(example["table"](example["load_records"]([tmp_path / "results"])))

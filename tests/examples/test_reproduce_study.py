@@ -1,4 +1,4 @@
-"""`examples/reproduce_study.py`: its table and override routing, and a tiny grid end to end."""
+"""`examples/reproduce_study.py`: scores and tables computed from run records, override routing, a tiny grid end to end."""
 
 from __future__ import annotations
 
@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 
+from manipagents.envs.collect import recipe_version
 from manipagents.trainers import load_checkpoint
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "reproduce_study.py"
@@ -22,23 +23,54 @@ def study():
     return runpy.run_path(str(EXAMPLE), run_name="reproduce_study")
 
 
-def _result(algorithm, dataset, seed, max_success):
-    return {"algorithm": algorithm, "dataset": dataset, "seed": seed, "max_success": max_success}
+def _record(algorithm, dataset, seed, best, *, extra=0.0):
+    """A record whose periodic evaluations (every 10 epochs) peak at `best`; the extra evaluation of
+    the lowest-validation-loss checkpoint at epoch 13 scores `extra` and must not count."""
+    evaluations = {"10": best / 2, "20": best, "13": extra}
+    return {
+        "algorithm": algorithm, "dataset": dataset, "seed": seed, "run_dir": f"runs/{algorithm}-{seed}",
+        "run": {"config": {"eval": {"every_epochs": 10}},
+                "scores": {"evaluations": {e: {"success_rate": r} for e, r in evaluations.items()}}},
+    }
+
+
+def test_a_run_scores_the_best_periodic_evaluation_of_its_record(study):
+    record = _record("bc", "lift_ph", 0, 0.4, extra=0.9)
+    assert study["curve"](record) == {10: 0.2, 13: 0.9, 20: 0.4}
+    assert study["max_success"](record) == 0.4
 
 
 def test_table_reports_mean_and_population_std_over_seeds(study):
-    results = [
-        _result("bc", "lift_ph", 0, 0.5), _result("bc", "lift_ph", 1, 1.0),
-        _result("bc_rnn", "lift_ph", 0, 0.2),
-        _result("bc_rnn", "lift_mh", 0, 0.1), _result("bc_rnn", "lift_mh", 1, 0.2), _result("bc_rnn", "lift_mh", 2, 0.3),
+    records = [
+        _record("bc", "lift_ph", 0, 0.5), _record("bc", "lift_ph", 1, 1.0, extra=1.0),
+        _record("bc_rnn", "lift_ph", 0, 0.2),
+        _record("bc_rnn", "lift_mh", 0, 0.1), _record("bc_rnn", "lift_mh", 1, 0.2), _record("bc_rnn", "lift_mh", 2, 0.3),
     ]
-    # std over seeds by hand: {50, 100} -> 25; {10, 20, 30} -> sqrt(200 / 3) = 8.16
-    assert study["table"](results, ["bc", "bc_rnn"], ["lift_ph", "lift_mh"]).splitlines() == [
-        "| dataset | bc | bc_rnn |",
+    # population std over seeds by hand: {50, 100} -> 25; {10, 20, 30} -> sqrt(200 / 3) = 8.16
+    assert study["table"](records, ["bc", "bc_rnn"], ["lift_ph", "lift_mh"]).splitlines() == [
+        "| dataset | BC | BC-RNN |",
         "|---|---|---|",
-        "| lift_ph | 75.0 ± 25.0 (n=2) | 20.0 ± 0.0 (n=1) |",
-        "| lift_mh | – | 20.0 ± 8.2 (n=3) |",
+        "| Lift (PH) | 75.0 ± 25.0 (n=2) | 20.0 ± 0.0 (n=1) |",
+        "| Lift (MH) | – | 20.0 ± 8.2 (n=3) |",
     ]
+    assert study["per_seed"](records, ["bc", "bc_rnn"], ["lift_mh"]).splitlines()[2] == "| Lift (MH) | – | 10 / 20 / 30 |"
+
+
+def test_tabulate_reads_record_folders_and_marks_scores_only_results(study, tmp_path):
+    folder = tmp_path / "records"
+    folder.mkdir()
+    for record in (_record("bc", "lift_ph", 0, 0.5), _record("bc", "lift_ph", 1, 0.7)):
+        (folder / f"bc-lift_ph-s{record['seed']}.json").write_text(json.dumps(record))
+    older = tmp_path / "older.json"  # scores only; its BC entry is superseded by the run records
+    older.write_text(json.dumps([
+        {"algorithm": "bcq", "dataset": "lift_ph", "seed": 0, "max_success": 0.25, "curve": {"30": 0.25}},
+        {"algorithm": "bc", "dataset": "lift_ph", "seed": 0, "max_success": 1.0, "curve": {"30": 1.0}},
+    ]))
+    result = subprocess.run([sys.executable, str(EXAMPLE), "--tabulate", str(folder), str(older)],
+                            check=True, capture_output=True, text=True, timeout=120)
+    rows = result.stdout.splitlines()
+    assert rows[:3] == ["| dataset | BC | BCQ |", "|---|---|---|", "| Lift (PH) | 60.0 ± 10.0 (n=2) | 25.0 ± 0.0 (n=1)† |"]
+    assert "| Lift (PH) | 50 / 70 | 25 |" in rows and rows[-1].startswith("† scores-only results")
 
 
 def test_prefixed_overrides_reach_only_their_algorithm(study):
@@ -55,17 +87,22 @@ def test_study_trains_the_grid_and_tabulates_it(tmp_path):
     command = [
         sys.executable, str(EXAMPLE), "--algorithms", "bc,bc_rnn", "--datasets", "lift_ph,lift_mg", "--seeds", "0,1",
         "--episodes", "4", "--epochs", "1", "--steps-per-epoch", "2", "--eval-every", "1", "--rollouts", "1",
-        "--horizon", "5", "--jobs", "2", "--out", str(out), "train.batch_size=4", "bc:algo.lr=0.0123",
+        "--horizon", "5", "--jobs", "2", "--out", str(out), "--runs", str(tmp_path / "runs"), "train.batch_size=4",
+        "bc:algo.lr=0.0123",
     ]
     result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
 
-    runs = json.loads((out / "bc-bc_rnn_lift_ph-lift_mg.json").read_text())
     grid = [(a, d, s) for d in ("lift_ph", "lift_mg") for a in ("bc", "bc_rnn") for s in (0, 1)]
-    assert [(r["algorithm"], r["dataset"], r["seed"]) for r in runs] == grid
+    assert sorted(p.name for p in out.glob("*.json")) == sorted(f"{a}-{d}-s{s}.json" for a, d, s in grid)
+    runs = [json.loads((out / f"{a}-{d}-s{s}.json").read_text()) for a, d, s in grid]
     for run in runs:
-        assert run["max_success"] == max(run["curve"].values()) and list(run["curve"]) == ["1"]
+        assert list(run["run"]["scores"]["evaluations"]) == ["1"] and run["study_command"][1:] == command[1:]
+        assert run["run"] == json.loads((Path(run["run_dir"]) / "run.json").read_text())  # the run's own record
+        assert run["run"]["dataset"]["profile"] == run["dataset"].split("_")[1]
+        assert run["run"]["dataset"]["recipe_version"] == recipe_version(run["dataset"].split("_")[1])
         config = load_checkpoint(Path(run["run_dir"]) / "checkpoints" / "last.pt")["config"]
+        assert run["run"]["config"] == config
         assert Path(run["run_dir"]).parent.name == f"{run['algorithm']}-{run['dataset']}-s{run['seed']}"
         assert (config["algorithm"], config["seed"]) == (run["algorithm"], run["seed"])
         assert Path(config["dataset"]).name == f"Lift-{run['dataset'].split('_')[1]}-low_dim-4ep-seed0"
@@ -75,8 +112,8 @@ def test_study_trains_the_grid_and_tabulates_it(tmp_path):
 
     expected = runpy.run_path(str(EXAMPLE), run_name="reproduce_study")["table"](runs, ["bc", "bc_rnn"], ["lift_ph", "lift_mg"])
     rows = expected.splitlines()
-    assert rows[0] == "| dataset | bc | bc_rnn |" and [r.split(" | ")[0] for r in rows[2:]] == ["| lift_ph", "| lift_mg"]
+    assert rows[0] == "| dataset | BC | BC-RNN |" and [r.split(" | ")[0] for r in rows[2:]] == ["| Lift (PH)", "| Lift (MG)"]
     assert all(cell.endswith("(n=2)") for row in rows[2:] for cell in row.strip(" |").split(" | ")[1:])
-    assert result.stdout.rstrip().endswith(expected)
+    assert expected in result.stdout
     table_file = (out / "bc-bc_rnn_lift_ph-lift_mg.md").read_text()
-    assert table_file.endswith(f"\n\n{expected}\n") and "N=1 epochs × M=2 steps, R=1 rollouts every E=1 epochs" in table_file
+    assert f"\n\n{expected}\n\nPer seed:" in table_file and "N=1 epochs × M=2 steps, R=1 rollouts every E=1 epochs" in table_file
