@@ -21,6 +21,7 @@ from manipagents.trainers import ConfigError, apply_overrides, get_preset, load_
 from manipagents.trainers.algorithms.gail_ppo import ARM_KEYS, network_keys
 from manipagents.trainers.evaluation import RolloutPolicy
 from manipagents.trainers.offline import build_parts
+from manipagents.trainers.provenance import read_run_record
 from manipagents.trainers.online import (
     EpisodeTracker,
     OnlineTrainer,
@@ -71,6 +72,12 @@ def _parts(config, demos):
 def test_lam_outside_the_unit_interval_is_rejected(value):
     with pytest.raises(ConfigError, match=rf"algo.lam .*\[0, 1\], got {value}"):
         _config(f"algo.lam={value}")
+
+
+@pytest.mark.parametrize("value", ["0", "-0.1"])
+def test_a_non_positive_input_scale_floor_is_rejected(value):
+    with pytest.raises(ConfigError, match=rf"algo.input_scale_floor must be positive, got {value}"):
+        _config(f"algo.input_scale_floor={value}")
 
 
 def test_the_study_variants_are_plain_overrides():
@@ -235,12 +242,12 @@ def _first_layer_inputs(network, td):
     return seen[0].reshape(-1, first.in_features)
 
 
-def _standardised_by_hand(raw: torch.Tensor) -> torch.Tensor:
-    return (raw - raw.mean(0)) / raw.std(0).clamp_min(1e-2)
+def _standardised_by_hand(raw: torch.Tensor, floor: float) -> torch.Tensor:
+    return (raw - raw.mean(0)) / raw.std(0).clamp_min(floor)
 
 
 def test_the_policy_and_the_value_see_inputs_standardised_by_the_demonstrations(demos):
-    config = _config(f"dataset={demos.root}")
+    config = _config(f"dataset={demos.root}", "algo.input_scale_floor=0.05")
     spec, parts = _parts(config, demos)
     raw_policy, raw_value = copy.deepcopy(parts.policy), copy.deepcopy(parts.loss.ppo.critic_network)
     standardize_networks(config, parts, spec, demos)
@@ -249,7 +256,7 @@ def test_the_policy_and_the_value_see_inputs_standardised_by_the_demonstrations(
     observations["is_init"] = torch.ones(steps.shape[0], 1, dtype=torch.bool)
     raw = _first_layer_inputs(raw_policy, observations.clone())
     assert (raw.std(0) < 0.1).sum() >= 10  # positions in metres: the raw inputs barely vary
-    assert torch.allclose(_first_layer_inputs(parts.policy, observations), _standardised_by_hand(raw), atol=1e-4)
+    assert torch.allclose(_first_layer_inputs(parts.policy, observations), _standardised_by_hand(raw, 0.05), atol=1e-4)
     # the value's privileged state as the env emits it at each demonstration state (not the stored slice)
     env = Lift(extra_obs=("privileged",))
     privileged = torch.stack([
@@ -258,7 +265,7 @@ def test_the_policy_and_the_value_see_inputs_standardised_by_the_demonstrations(
     states = TensorDict({("observation", "privileged_state"): privileged}, [len(privileged)])
     raw = _first_layer_inputs(raw_value, states.clone())
     value_in = _first_layer_inputs(parts.loss.ppo.critic_network, states)
-    assert torch.allclose(value_in, _standardised_by_hand(raw), atol=1e-3)
+    assert torch.allclose(value_in, _standardised_by_hand(raw, 0.05), atol=1e-3)
 
 
 def test_a_reloaded_policy_acts_as_the_trained_one(demos, tmp_path):
@@ -327,6 +334,10 @@ def test_training_checkpoints_reports_and_resumes(demos, tmp_path, capsys):
     last = load_checkpoint(run / "checkpoints" / "last.pt")
     assert (last["epoch"], last["step"]) == (3, 60)
     assert (run / "checkpoints" / "best_success.pt").is_file() and (run / "report.txt").is_file()
+    record = read_run_record(run)  # the run's provenance, as the offline trainer writes it
+    assert record["config"]["algo"]["total_frames"] == 60 and record["dataset"]["path"] == str(demos.root)
+    evaluated = {str(int(row["epoch"])): row["eval/success_rate"] for row in result.history if "eval/success_rate" in row}
+    assert {epoch: e["success_rate"] for epoch, e in record["scores"]["evaluations"].items()} == evaluated
     loaded = load_policy(run / "checkpoints" / "last.pt")  # a checkpoint deploys without the demonstrations
     env = loaded.make_env(1)
     with torch.no_grad():
@@ -337,3 +348,4 @@ def test_training_checkpoints_reports_and_resumes(demos, tmp_path, capsys):
     assert [row["epoch"] for row in resumed.history] == [1.0, 2.0, 3.0, 4.0, 5.0]
     assert resumed.history[:3] == result.history
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 100
+    assert read_run_record(run)["resumed"]

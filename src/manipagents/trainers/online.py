@@ -62,6 +62,7 @@ from .offline import (
     seed_everything,
 )
 from .parts import AlgorithmParts, DataSpec, OptimizerGroup
+from .provenance import finish_run_record, start_run_record
 from .selection import EvalResult, PolicySelection
 
 __all__ = [
@@ -210,8 +211,9 @@ def standardize_networks(config: TrainConfig, parts: AlgorithmParts, spec: DataS
     """Standardise the inputs of the discriminator, the policy and the value with the demonstrations' statistics.
 
     Each network maps its (low-dim) inputs to `(x - mu) / sigma` with the per-feature
-    mean and floored std of the demonstration steps (buffers saved with the weights, so
-    a reloaded policy sees the same inputs). The privileged state of the value is
+    mean and floored std of the demonstration steps (the discriminator's std floored at
+    0.01, the policy's and the value's at `algo.input_scale_floor`; buffers saved with
+    the weights, so a reloaded policy sees the same inputs). The privileged state of the value is
     `qpos, qvel`, read from the stored simulator `state` (time, qpos, qvel, ...).
 
     Raises:
@@ -222,7 +224,8 @@ def standardize_networks(config: TrainConfig, parts: AlgorithmParts, spec: DataS
     demos = source.as_tensordict()
     discriminator = parts.loss.discriminator_loss.discriminator
     discriminator.standardize(demos.select(*discriminator.in_keys))
-    standardize_inputs(parts.policy, demos)
+    floor = config.algo.input_scale_floor
+    standardize_inputs(parts.policy, demos, min_scale=floor)
     value_samples = demos
     if PRIVILEGED_STATE_KEY in spec.obs_shapes:
         if "state" not in demos.keys():
@@ -232,7 +235,7 @@ def standardize_networks(config: TrainConfig, parts: AlgorithmParts, spec: DataS
             )
         (dim,) = spec.obs_shapes[PRIVILEGED_STATE_KEY]
         value_samples = TensorDict({PRIVILEGED_STATE_KEY: demos.get("state")[..., 1 : 1 + dim]}, demos.batch_size)
-    standardize_inputs(parts.loss.ppo.critic_network, value_samples)
+    standardize_inputs(parts.loss.ppo.critic_network, value_samples, min_scale=floor)
 
 
 # --------------------------------------------------------------------------- episode statistics
@@ -722,6 +725,8 @@ def train_online(
     from manipagents.trainers.distributed import DistributedContext
 
     folder, logger = _run_outputs(config, DistributedContext(), run_dir, log_hparams=checkpoint is None)
+    if folder is not None:
+        start_run_record(folder, config, source, resumed=checkpoint is not None)
     trainer = OnlineTrainer(
         config, parts, spec, demonstrations=demonstrations, factories=factories, run_dir=folder, logger=logger,
         generators={"demonstrations": demonstrations.sampler.generator},
@@ -730,7 +735,10 @@ def train_online(
         trainer.load_state_dict(checkpoint)
     seed_everything(derive_seed(config.seed, 0, trainer.epoch))
     try:
-        return trainer.fit()
+        result = trainer.fit()
+        if folder is not None:
+            finish_run_record(folder, result.selection)
+        return result
     finally:
         trainer.close()
 

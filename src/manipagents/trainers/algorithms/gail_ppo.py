@@ -101,6 +101,13 @@ class GAILPPOConfig:
         value_input: `"privileged"` (an MLP on the simulator's positions and velocities,
             Sec. III-B2) or `"observation"` (the policy's inputs, the ablation).
         value_dims: hidden sizes of the value MLP.
+        input_scale_floor: floor of the per-feature std with which the policy's and the
+            value's low-dim inputs are standardised (`(x - mu) / max(sigma, floor)`, `mu`
+            and `sigma` from the demonstrations). The demonstrations' cube and gripper
+            positions vary by 1-6 cm while an exploring arm moves tens of centimetres:
+            with a 1 cm floor its inputs reach 20-50 and saturate the tanh layers
+            (measured: the arm drifts away from the cube and never reaches it in 50,000
+            frames); 0.1 keeps them within a few units.
         discriminator_keys: the feature names the discriminator reads: the object-centric
             mask (App. C: the task's object features, arm keys left out); add `ARM_KEYS`
             for the unmasked ablation.
@@ -144,6 +151,7 @@ class GAILPPOConfig:
     init_log_std: float = -1.0
     value_input: Literal["privileged", "observation"] = "privileged"
     value_dims: tuple[int, ...] = (64, 64)
+    input_scale_floor: float = 0.1
     discriminator_keys: tuple[str, ...] = ("observation.object",)
     discriminator_actions: bool = False
     discriminator_dims: tuple[int, ...] = (100, 64)
@@ -166,6 +174,8 @@ class GAILPPOConfig:
                 raise ConfigError(f"algo.{name} must be non-negative, got {getattr(self, name)}")
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"algo.episode_length must be at least 1 or none, got {self.episode_length}")
+        if not self.input_scale_floor > 0:
+            raise ConfigError(f"algo.input_scale_floor must be positive, got {self.input_scale_floor}")
         if not self.discriminator_keys:
             raise ConfigError("algo.discriminator_keys is empty: name the object features the discriminator reads")
 
