@@ -38,16 +38,17 @@ def lift_mg(tmp_path_factory) -> Path:
 # ---------------------------------------------------------------------------- BC family
 
 # The BC and BC-RNN presets (Tables 6, 8) on a CI budget: 3,000 steps instead of 200,000,
-# so a 10x learning rate with a 0.05 floor on the GMM scales (robomimic: 1e-4), and acting
-# with the most likely mode. At this rate a lower floor is unstable: with 0.01 the scales
-# of the near-constant action dimensions shrink to it, the training loss swings between
-# epochs and the final weights of BC-RNN failed every rollout (docs/robomimic-study.md).
+# so a 10x learning rate, a floor on the GMM scales (robomimic: 1e-4), and acting with the
+# most likely mode. The floor that holds at this rate differs: BC-RNN needs 0.05 (with
+# 0.01 the scales of the near-constant action dimensions shrink to it, the training loss
+# swings between epochs and the final weights of one seed failed every rollout,
+# docs/robomimic-study.md), while BC's final weights with 0.05 scored 22-100% across
+# seeds and with 0.01 98-100%.
 BC_BUDGET = [
     "train.num_epochs=60",
     "train.steps_per_epoch=50",
     "train.batch_size=64",
     "algo.lr=1e-3",
-    "algo.actor.min_std=0.05",
     "eval.horizon=120",
     "eval.deterministic=true",
 ]
@@ -55,7 +56,7 @@ BC_BUDGET = [
 
 def bc_rnn_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
     """BC-RNN-GMM (a 128-unit LSTM instead of 400) on Lift PH: trained and untrained success rates."""
-    config = lift_config(dataset, out, "bc_rnn/low_dim/ph", [*BC_BUDGET, "algo.rnn.hidden_size=128"], seed=seed)
+    config = lift_config(dataset, out, "bc_rnn/low_dim/ph", [*BC_BUDGET, "algo.actor.min_std=0.05", "algo.rnn.hidden_size=128"], seed=seed)
     assert config.algo.actor.head == "gmm" and config.algo.actor.num_modes == 5 and config.algo.rnn.seq_len == 10
     trainer = train_to_the_end(config)
     return scores(trainer, untrained=untrained_policy(trainer))
@@ -69,7 +70,7 @@ def test_bc_rnn_gmm_learns_lift_from_proficient_demonstrations(lift_ph, tmp_path
 
 def bc_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
     """BC-GMM (the Table 6 MLP of 1024 x 1024) on Lift PH: trained and untrained success rates."""
-    config = lift_config(dataset, out, "bc/low_dim/ph", BC_BUDGET, seed=seed)
+    config = lift_config(dataset, out, "bc/low_dim/ph", [*BC_BUDGET, "algo.actor.min_std=0.01"], seed=seed)
     assert config.algo.actor.head == "gmm" and tuple(config.algo.actor.mlp_dims) == (1024, 1024)
     trainer = train_to_the_end(config)
     return scores(trainer, untrained=untrained_policy(trainer))
