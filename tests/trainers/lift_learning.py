@@ -87,3 +87,10 @@ def scores(trainer: OfflineTrainer, **controls: Any) -> dict[str, float]:
     each control policy (20 rollouts)."""
     controls = {name: success_rate(trainer, policy, rollouts=CONTROL_ROLLOUTS) for name, policy in controls.items()}
     return {"trained": success_rate(trainer), **controls}
+
+
+def trained_and_untrained(config: TrainConfig) -> dict[str, float]:
+    """Train `config`; the success rates of its final weights and, as the control that must
+    fail, of the same networks at their initial weights."""
+    trainer = train_to_the_end(config)
+    return scores(trainer, untrained=untrained_policy(trainer))

@@ -10,6 +10,7 @@ same runs over seeds and float paths off CI (its records: `docs/results/learning
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import pytest
@@ -18,10 +19,9 @@ import torch
 from .lift_learning import (
     lift_config,
     lift_dataset,
-    scores,
     success_rate,
     train_to_the_end,
-    untrained_policy,
+    trained_and_untrained,
 )
 
 
@@ -58,8 +58,7 @@ def bc_rnn_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
     """BC-RNN-GMM (a 128-unit LSTM instead of 400) on Lift PH: trained and untrained success rates."""
     config = lift_config(dataset, out, "bc_rnn/low_dim/ph", [*BC_BUDGET, "algo.actor.min_std=0.05", "algo.rnn.hidden_size=128"], seed=seed)
     assert config.algo.actor.head == "gmm" and config.algo.actor.num_modes == 5 and config.algo.rnn.seq_len == 10
-    trainer = train_to_the_end(config)
-    return scores(trainer, untrained=untrained_policy(trainer))
+    return trained_and_untrained(config)
 
 
 @pytest.mark.slow
@@ -72,8 +71,7 @@ def bc_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
     """BC-GMM (the Table 6 MLP of 1024 x 1024) on Lift PH: trained and untrained success rates."""
     config = lift_config(dataset, out, "bc/low_dim/ph", [*BC_BUDGET, "algo.actor.min_std=0.01"], seed=seed)
     assert config.algo.actor.head == "gmm" and tuple(config.algo.actor.mlp_dims) == (1024, 1024)
-    trainer = train_to_the_end(config)
-    return scores(trainer, untrained=untrained_policy(trainer))
+    return trained_and_untrained(config)
 
 
 @pytest.mark.slow
@@ -101,29 +99,19 @@ HIERARCHICAL_BUDGET = [
 ]
 
 
-def hbc_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
-    """HBC on Lift PH: success rates of the trained policy and of the same networks untrained."""
-    config = lift_config(dataset, out, "hbc/low_dim/ph", HIERARCHICAL_BUDGET, seed=seed)
-    trainer = train_to_the_end(config)
-    return scores(trainer, untrained=untrained_policy(trainer))
+def hierarchical_scores(algorithm: str, dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
+    """HBC or IRIS on Lift PH: success rates of the trained policy and of the same networks untrained."""
+    return trained_and_untrained(lift_config(dataset, out, f"{algorithm}/low_dim/ph", HIERARCHICAL_BUDGET, seed=seed))
+
+
+hbc_scores = functools.partial(hierarchical_scores, "hbc")
+iris_scores = functools.partial(hierarchical_scores, "iris")
 
 
 @pytest.mark.slow
-def test_hbc_learns_lift_from_proficient_demonstrations(lift_ph, tmp_path):
-    rates = hbc_scores(lift_ph, tmp_path)
-    assert rates["trained"] >= 0.4 and rates["untrained"] <= 0.1, rates
-
-
-def iris_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
-    """IRIS on Lift PH: success rates of the trained policy and of the same networks untrained."""
-    config = lift_config(dataset, out, "iris/low_dim/ph", HIERARCHICAL_BUDGET, seed=seed)
-    trainer = train_to_the_end(config)
-    return scores(trainer, untrained=untrained_policy(trainer))
-
-
-@pytest.mark.slow
-def test_iris_learns_lift_from_proficient_demonstrations(lift_ph, tmp_path):
-    rates = iris_scores(lift_ph, tmp_path)
+@pytest.mark.parametrize("algorithm", ["hbc", "iris"])
+def test_hierarchical_policies_learn_lift_from_proficient_demonstrations(algorithm, lift_ph, tmp_path):
+    rates = hierarchical_scores(algorithm, lift_ph, tmp_path)
     assert rates["trained"] >= 0.4 and rates["untrained"] <= 0.1, rates
 
 

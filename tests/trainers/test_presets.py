@@ -20,6 +20,9 @@ REMOVED = (("algo", "l2_weight"), ("algo", "actor", "l2_weight"))
 ADDED = {
     "collector": {"backend": "local", "num_workers": 1, "envs_per_worker": None, "address": None, "cpus_per_worker": 1.0},
 }
+# Fields added to existing sections since, with their defaults: compiled training steps
+# (`train.compile`, off by default, and its `torch.compile` mode).
+ADDED_FIELDS = {("train", "compile"): False, ("train", "compile_mode"): "default"}
 
 
 def _recorded() -> dict[str, dict]:
@@ -32,6 +35,11 @@ def _recorded() -> dict[str, dict]:
             if isinstance(node, dict):
                 node.pop(path[-1], None)
         config.update(copy.deepcopy(ADDED))
+        for (*path, name), value in ADDED_FIELDS.items():
+            node = config
+            for part in path:
+                node = node[part]
+            node[name] = value
     return presets
 
 
@@ -58,3 +66,12 @@ def test_the_removed_options_were_recorded_and_are_gone():
     changed = copy.deepcopy(RECORDED["bc/low_dim/ph"])
     changed["algo"]["lr"] *= 2
     assert config_to_dict(get_preset("bc/low_dim/ph")) != changed
+
+
+def test_the_added_fields_were_not_recorded():
+    recorded = json.loads(FIXTURE.read_text())
+    for (*path, name) in ADDED_FIELDS:
+        node = recorded["bc/low_dim/ph"]
+        for part in path:
+            node = node[part]
+        assert name not in node
