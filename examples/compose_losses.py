@@ -2,19 +2,19 @@
 
 The script reads top to bottom, with no trainer class:
 
-1. load a LeRobot dataset and build two views of it: ``[B, 10]`` windows for the
-   BC-RNN actor and ``(s, a, r, s')`` transitions for the critics;
-2. one observation encoder shared by both: it writes ``"features"``, which the
+1. load a LeRobot dataset and build two views of it: `[B, 10]` windows for the
+   BC-RNN actor and `(s, a, r, s')` transitions for the critics;
+2. one observation encoder shared by both: it writes `"features"`, which the
    actor and the critics read; the BC-RNN term trains it and the critics read it
    detached (with the critics' TD gradients in it as well, the actor alone failed
    every rollout after 1,500 steps);
-3. two losses from different algorithms: ``BCRNNLoss`` (robomimic App. C.1) trains the
-   GMM actor, the critic term of ``BCQLoss`` (App. C.2) trains a Q ensemble whose
-   target ranks 10 actions drawn from that same actor at ``s'``;
-4. one optimiser per owner of a ``loss_*`` term (actor and shared encoder:
-   ``loss_actor``; critics: ``loss_qvalue``), soft target updates;
+3. two losses from different algorithms: `BCRNNLoss` (robomimic App. C.1) trains the
+   GMM actor, the critic term of `BCQLoss` (App. C.2) trains a Q ensemble whose
+   target ranks 10 actions drawn from that same actor at `s'`;
+4. one optimiser per owner of a `loss_*` term (actor and shared encoder:
+   `loss_actor`; critics: `loss_qvalue`), soft target updates;
 5. rollouts in the simulator with a policy that uses both parts: draw N actions
-   from the BC-RNN's GMM (its LSTM state refreshed every 10 steps; in ``eval()`` mode
+   from the BC-RNN's GMM (its LSTM state refreshed every 10 steps; in `eval()` mode
    the GMM samples with low noise, close to its mode means, as BCQ's GMM sampler
    does in robomimic) and act with the one the first critic values most — next to
    the BC-RNN actor alone, on the same initial states.
@@ -29,8 +29,8 @@ the same initial states; compare them on the default proficient data and on
 `--dataset` MG data.
     python examples/compose_losses.py --dataset PATH --env Lift
 
-With no ``--dataset``, a proficient-operator (``ph``) low-dim Lift dataset is generated
-by the scripted demonstrators, or reused from the cache (``$MANIPAGENTS_CACHE``).
+With no `--dataset`, a proficient-operator (`ph`) low-dim Lift dataset is generated
+by the scripted demonstrators, or reused from the cache (`$MANIPAGENTS_CACHE`).
 """
 
 from __future__ import annotations

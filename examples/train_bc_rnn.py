@@ -9,14 +9,14 @@ LSTM's state is refreshed every 10 steps and actions come from the low-noise GMM
     python examples/train_bc_rnn.py --epochs 2000 --steps-per-epoch 100 --eval-every 50 --rollouts 50
     python examples/train_bc_rnn.py --dataset PATH --preset mh --precision bf16
 
-With no ``--dataset``, a proficient-operator (``ph``) low-dim Lift dataset is generated
-by the scripted demonstrators, or reused from the cache (``$MANIPAGENTS_CACHE``).
-Training follows the ``bc_rnn/low_dim/<preset>`` preset on a CPU-sized budget: 3,000
-gradient steps instead of 200,000, so a smaller LSTM (``--hidden 400`` for Table 8's),
-a 10x learning rate, a 0.01 floor on the GMM scales (``--min-std 1e-4`` for Table 8's;
+With no `--dataset`, a proficient-operator (`ph`) low-dim Lift dataset is generated
+by the scripted demonstrators, or reused from the cache (`$MANIPAGENTS_CACHE`).
+Training follows the `bc_rnn/low_dim/<preset>` preset on a CPU-sized budget: 3,000
+gradient steps instead of 200,000, so a smaller LSTM (`--hidden 400` for Table 8's),
+a 10x learning rate, a 0.01 floor on the GMM scales (`--min-std 1e-4` for Table 8's;
 robomimic found the two equivalent at full length, but in a short run the 1e-4 floor
 spends the steps on near-constant action dimensions) and rollouts that act with the
-most likely GMM mode (``--sample-modes`` for robomimic's low-noise sampling). It
+most likely GMM mode (`--sample-modes` for robomimic's low-noise sampling). It
 evaluates rollouts as it goes and ends with the table of the best-success,
 lowest-validation-loss and last checkpoints (robomimic Sec. 4.5). Success rates of
 BC-RNN on scripted Lift data, each with its run record, are in docs/robomimic-study.md
