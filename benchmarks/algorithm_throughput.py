@@ -1,4 +1,4 @@
-"""Training-step throughput of HBC, IRIS, BCQ and CQL: ours vs robomimic 0.3.0 vs a bare PyTorch step.
+"""Training-step throughput of HBC, IRIS, BCQ, CQL and image BC-RNN: ours vs robomimic 0.3.0 vs a bare PyTorch step.
 
 One step is everything a trainer does per batch except sampling it: the losses, the
 backward passes, every optimiser's step and the target updates —
@@ -27,6 +27,21 @@ backward passes, every optimiser's step and the target updates —
   the log-sum-exp over 3N = 30 proposals (N uniform, N from pi(.|s), N from pi(.|s')),
   the Lagrange weight alpha'.
 
+* compiled: ours with ``train.compile=true`` (the loss forward and backward and the
+  parameter update through ``torch.compile``; it compiles during the warm-up, and its
+  compile time is printed); ``--no-compiled`` leaves it out.
+
+The image BC-RNN (``bc_rnn_image``, preset ``bc_rnn/image/ph``, Table 9 shapes) reads
+proprioception and two 84x84 uint8 cameras, random-cropped to 76: per camera a ResNet-18
+trunk, a 64-keypoint spatial softmax and a linear layer to 64 features, then a 2x1000
+LSTM and a 5-mode GMM; on CPU its batch is 4 windows of 10. Its bare step is the same
+layers in plain PyTorch (torchvision's ResNet-18 trunk, the crop as one gather, the
+spatial softmax written out), its robomimic step robomimic's ``VisualCore`` with
+``ResNet18Conv``, ``SpatialSoftmax`` and ``CropRandomizer`` of the same sizes (images as
+float CHW, as its loader hands them over). ``ours_chlast`` is ours with the convolution
+weights in channels-last memory format (our encoder's images are channels-last already:
+it permutes HWC frames to NCHW views).
+
 Shapes are robomimic's Lift low-dim ones (19-D observation in 4 entries, 7-D action).
 HBC/IRIS use batches of windows (``[B, T]``, 100 x 10); BCQ/CQL use transition batches
 (``[B]``: observation, next observation, action, reward, terminated, done) of the
@@ -34,7 +49,7 @@ presets' sizes (BCQ 100, CQL 1024) unless ``--batch-size`` is given. Methods run
 alternating rounds of ``--steps`` steps on pinned threads; per-step medians
 (wall-clock and process CPU time, which stays meaningful on a shared machine with one
 thread) and the ratios are printed.
-Run with ``python benchmarks/algorithm_throughput.py [--algorithms hbc iris bcq cql] [--threads 2] [--rounds 7]``.
+Run with ``python benchmarks/algorithm_throughput.py [--algorithms hbc iris bcq cql bc_rnn_image] [--threads 2] [--rounds 7]``.
 """
 
 from __future__ import annotations
@@ -43,6 +58,7 @@ import argparse
 import copy
 import json
 import math
+import os
 import statistics
 import time
 from collections.abc import Callable
@@ -55,20 +71,41 @@ from torch.func import functional_call
 
 LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 OBS_DIM, ACTION_DIM = sum(LOW_DIM.values()), 7
-SEQUENCE_ALGORITHMS = ("hbc", "iris")  # [B, T] windows, an LSTM actor: the bf16 variant applies
-DATASETS = {"hbc": ("ph",), "iris": ("ph",), "bcq": ("ph", "mg"), "cql": ("ph",)}
+# the image agents' observations (robomimic App. E.2): proprioception and two 84x84 cameras
+PROPRIO = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2}
+CAMERAS, IMAGE_SIZE, CROP = ("agentview", "robot0_eye_in_hand"), 84, 76
+SEQUENCE_ALGORITHMS = ("hbc", "iris", "bc_rnn_image")  # [B, T] windows, an LSTM actor: the bf16 variant applies
+DATASETS = {"hbc": ("ph",), "iris": ("ph",), "bcq": ("ph", "mg"), "cql": ("ph",), "bc_rnn_image": ("ph",)}
+DEFAULT_BATCH = {"bc_rnn_image": 4}  # the image model on CPU: batches of 4 windows (the preset trains 16 x 10)
 
 
 def preset_name(algorithm: str, dataset: str) -> str:
+    if algorithm == "bc_rnn_image":
+        return f"bc_rnn/image/{dataset}"
     return f"{algorithm}/low_dim/{dataset}"
+
+
+def observation_shapes(algorithm: str) -> dict:
+    """The observation entries of `algorithm`'s networks (images HWC uint8)."""
+    if algorithm == "bc_rnn_image":
+        shapes = {("observation", k): (d,) for k, d in PROPRIO.items()}
+        shapes.update({("observation", "images", c): (IMAGE_SIZE, IMAGE_SIZE, 3) for c in CAMERAS})
+        return shapes
+    return {("observation", k): (d,) for k, d in LOW_DIM.items()}
 
 
 # --------------------------------------------------------------------------- ours
 
 
+def _observation(shape: tuple, *lead: int) -> torch.Tensor:
+    if len(shape) == 3:  # a camera: uint8 HWC, as stored
+        return torch.randint(0, 256, (*lead, *shape), dtype=torch.uint8)
+    return torch.randn(*lead, *shape)
+
+
 def sequence_batch(shapes: dict, b: int, t: int) -> TensorDict:
     """Windows ``[B, T]`` with subgoals (the last frame of each window), as HBC/IRIS sample them."""
-    obs = {k: torch.randn(b, t, *s) for k, s in shapes.items()}
+    obs = {k: _observation(s, b, t) for k, s in shapes.items()}
     return TensorDict(
         {
             **obs,
@@ -106,26 +143,37 @@ def transition_batch(shapes: dict, b: int) -> TensorDict:
     )
 
 
-def ours_step(algorithm: str, dataset: str, batch_size: int, seq_len: int, precision: str) -> Callable[[], object]:
+def ours_step(
+    algorithm: str, dataset: str, batch_size: int, seq_len: int, precision: str, *, compile: bool = False,
+    channels_last: bool = False,
+) -> Callable[[], object]:
+    """Our trainer's step; `compile` sets `train.compile=true` (the step compiles during the
+    warm-up; its compile time is printed), `channels_last` stores the convolutions' weights
+    channels-last."""
     from manipagents.trainers import OfflineTrainer, build_algorithm, get_preset
     from manipagents.trainers.algorithms import DataSpec
     from manipagents.trainers.config import apply_overrides
     from manipagents.trainers.cores import configure_cores
 
     config = apply_overrides(
-        get_preset(preset_name(algorithm, dataset)), [f"train.precision={precision}", f"train.batch_size={batch_size}"]
+        get_preset(preset_name(algorithm, dataset)),
+        [f"train.precision={precision}", f"train.batch_size={batch_size}", *(["train.compile=true"] if compile else [])],
     )
-    shapes = {("observation", k): (d,) for k, d in LOW_DIM.items()}
-    spec = DataSpec(shapes, {k: "float32" for k in shapes}, ACTION_DIM)
+    shapes = observation_shapes(algorithm)
+    spec = DataSpec(shapes, {k: "uint8" if len(s) == 3 else "float32" for k, s in shapes.items()}, ACTION_DIM)
     parts = build_algorithm(config, spec, None)
     configure_cores([parts.loss, parts.policy], bf16=precision == "bf16")  # as train() does
+    if channels_last:
+        parts.loss.to(memory_format=torch.channels_last)
     if algorithm in SEQUENCE_ALGORITHMS:
         batch = sequence_batch(shapes, batch_size, seq_len)
     else:
         batch = transition_batch(shapes, batch_size)
     trainer = OfflineTrainer(config, parts, spec, train_buffer=None)
     parts.loss.train()
-    return lambda: trainer.optimize(batch)
+    step = lambda: trainer.optimize(batch)  # noqa: E731
+    step.trainer = trainer
+    return step
 
 
 # --------------------------------------------------------------------------- robomimic
@@ -207,13 +255,65 @@ def _configure_cql(config, ours) -> None:
     algo.critic.cql_weight = ours.cql_weight
 
 
-def robomimic_step(algorithm: str, dataset: str, batch_size: int, seq_len: int) -> Callable[[], object]:
+def robomimic_image_step(batch_size: int, seq_len: int, device: str = "cpu") -> Callable[[], object]:
+    """robomimic 0.3.0's image BC-RNN-GMM (Table 9 shapes, every size read from our preset):
+    ResNet-18 + SpatialSoftmax + linear per camera, crop randomizer, 2-layer LSTM, 5-mode GMM.
+
+    Its images are float CHW in [0, 1], as its dataset loader hands them over.
+    """
     import robomimic.utils.obs_utils as ObsUtils
     from robomimic.algo import algo_factory
     from robomimic.config import config_factory
 
     from manipagents.trainers import get_preset
 
+    ours = get_preset(preset_name("bc_rnn_image", "ph"))
+    config = config_factory("bc")
+    cameras = [f"{c}_image" for c in CAMERAS]
+    with config.values_unlocked():
+        config.observation.modalities.obs.low_dim, config.observation.modalities.obs.rgb = list(PROPRIO), cameras
+        rgb = config.observation.encoder.rgb
+        rgb.core_kwargs.feature_dimension = ours.observation.image_feature_dim
+        rgb.core_kwargs.backbone_class = "ResNet18Conv"
+        rgb.core_kwargs.backbone_kwargs.pretrained = False
+        rgb.core_kwargs.backbone_kwargs.input_coord_conv = False
+        rgb.core_kwargs.pool_class = "SpatialSoftmax"
+        rgb.core_kwargs.pool_kwargs.num_kp = ours.observation.num_keypoints
+        rgb.core_kwargs.pool_kwargs.learnable_temperature = False
+        rgb.core_kwargs.pool_kwargs.temperature = 1.0
+        rgb.core_kwargs.pool_kwargs.noise_std = 0.0
+        rgb.obs_randomizer_class = "CropRandomizer"
+        rgb.obs_randomizer_kwargs.crop_height = rgb.obs_randomizer_kwargs.crop_width = ours.observation.crop_size
+        rgb.obs_randomizer_kwargs.num_crops = 1
+        rgb.obs_randomizer_kwargs.pos_enc = False
+        algo = config.algo
+        algo.optim_params.policy.learning_rate.initial = ours.algo.lr
+        algo.actor_layer_dims = tuple(ours.algo.actor.mlp_dims)
+        algo.gmm.enabled, algo.gmm.num_modes = True, ours.algo.actor.num_modes
+        algo.rnn.enabled, algo.rnn.horizon = True, ours.algo.rnn.horizon
+        algo.rnn.hidden_dim, algo.rnn.num_layers = ours.algo.rnn.hidden_size, ours.algo.rnn.num_layers
+        config.train.seq_length, config.train.batch_size = seq_len, batch_size
+    ObsUtils.initialize_obs_utils_with_config(config)
+    shapes = {**{k: (d,) for k, d in PROPRIO.items()}, **{c: (3, IMAGE_SIZE, IMAGE_SIZE) for c in cameras}}
+    model = algo_factory("bc", config, obs_key_shapes=shapes, ac_dim=ACTION_DIM, device=device)
+    model.set_train()
+    b, t = batch_size, seq_len
+    batch = {
+        "obs": {k: torch.rand(b, t, *s) if len(s) == 3 else torch.randn(b, t, *s) for k, s in shapes.items()},
+        "actions": torch.rand(b, t, ACTION_DIM) * 2 - 1,
+    }
+    return lambda: model.train_on_batch(model.process_batch_for_training(batch), epoch=0)
+
+
+def robomimic_step(algorithm: str, dataset: str, batch_size: int, seq_len: int, device: str = "cpu") -> Callable[[], object]:
+    import robomimic.utils.obs_utils as ObsUtils
+    from robomimic.algo import algo_factory
+    from robomimic.config import config_factory
+
+    from manipagents.trainers import get_preset
+
+    if algorithm == "bc_rnn_image":
+        return robomimic_image_step(batch_size, seq_len, device)
     config = config_factory(algorithm)
     t = seq_len if algorithm in SEQUENCE_ALGORITHMS else 1  # BCQ/CQL take index 0 of a length-1 sequence
     with config.values_unlocked():
@@ -226,7 +326,7 @@ def robomimic_step(algorithm: str, dataset: str, batch_size: int, seq_len: int) 
             configure = _configure_bcq if algorithm == "bcq" else _configure_cql
             configure(config, get_preset(preset_name(algorithm, dataset)).algo)
     ObsUtils.initialize_obs_utils_with_config(config)
-    model = algo_factory(algorithm, config, obs_key_shapes={k: (d,) for k, d in LOW_DIM.items()}, ac_dim=ACTION_DIM, device="cpu")
+    model = algo_factory(algorithm, config, obs_key_shapes={k: (d,) for k, d in LOW_DIM.items()}, ac_dim=ACTION_DIM, device=device)
     model.set_train()
     b = batch_size
     batch = {
@@ -445,7 +545,64 @@ def bare_cql_step(batch_size: int) -> Callable[[], object]:
     return step
 
 
+def bare_image_step(batch_size: int, seq_len: int) -> Callable[[], object]:
+    """Image BC-RNN-GMM with our preset's sizes in plain PyTorch: per camera a random 76x76 crop
+    (one gather), torchvision's ResNet-18 trunk, a 1x1 keypoint convolution with a spatial
+    softmax and a linear layer; the 2-layer LSTM (native CPU kernels), the linear GMM head,
+    the closed-form GMM NLL and fused Adam."""
+    import torchvision
+
+    from manipagents.trainers import get_preset
+
+    ours = get_preset(preset_name("bc_rnn_image", "ph"))
+    obs, rnn, k = ours.observation, ours.algo.rnn, ours.algo.actor.num_modes
+    b, t, n = batch_size, seq_len, batch_size * seq_len
+    trunks = [nn.Sequential(*list(torchvision.models.resnet18(weights=None).children())[:-2]) for _ in CAMERAS]
+    side = math.ceil(obs.crop_size / 32)  # the trunk's output size
+    keypoints = [nn.Conv2d(512, obs.num_keypoints, 1) for _ in CAMERAS]
+    projections = [nn.Linear(2 * obs.num_keypoints, obs.image_feature_dim) for _ in CAMERAS]
+    lin = torch.linspace(-1.0, 1.0, side)
+    grid = torch.stack([lin.repeat(side), lin.repeat_interleave(side)], -1)  # (x, y) per flattened pixel
+    low_dim = sum(PROPRIO.values())
+    lstm = nn.LSTM(low_dim + len(CAMERAS) * obs.image_feature_dim, rnn.hidden_size, rnn.num_layers, batch_first=True)
+    head = nn.Linear(rnn.hidden_size, k * (2 * ACTION_DIM + 1))
+    (optimizer,) = _adam([([*trunks, *keypoints, *projections, lstm, head], ours.algo.lr)])
+    proprio = torch.randn(b, t, low_dim)
+    images = [torch.randint(0, 256, (n, IMAGE_SIZE, IMAGE_SIZE, 3), dtype=torch.uint8) for _ in CAMERAS]
+    action = torch.rand(b, t, ACTION_DIM) * 2 - 1
+    span = torch.arange(obs.crop_size)
+    half_log_2pi = 0.5 * math.log(2 * math.pi)
+
+    def crop(x: torch.Tensor) -> torch.Tensor:
+        top = torch.randint(0, IMAGE_SIZE - obs.crop_size + 1, (n, 1))
+        left = torch.randint(0, IMAGE_SIZE - obs.crop_size + 1, (n, 1))
+        return x[torch.arange(n).view(n, 1, 1), (top + span).unsqueeze(-1), (left + span).unsqueeze(-2)]
+
+    def step() -> None:
+        optimizer.zero_grad(set_to_none=True)
+        features = [proprio]
+        for x, trunk, keypoint, project in zip(images, trunks, keypoints, projections):
+            x = crop(x).permute(0, 3, 1, 2).float() / 255.0
+            attention = torch.softmax(keypoint(trunk(x)).flatten(-2), -1)
+            features.append(project((attention @ grid).flatten(1)).view(b, t, -1))
+        torch.backends.mkldnn.enabled = False  # PyTorch's native LSTM kernels, as ours
+        out = lstm(torch.cat(features, -1))[0]
+        torch.backends.mkldnn.enabled = True
+        loc, scale, logits = head(out).split((k * ACTION_DIM, k * ACTION_DIM, k), -1)
+        loc = torch.tanh(loc).unflatten(-1, (k, ACTION_DIM))
+        scale = (nn.functional.softplus(scale) + 1e-4).unflatten(-1, (k, ACTION_DIM))
+        z = (action.unsqueeze(-2) - loc) / scale
+        component = -(0.5 * z.square() + scale.log()).sum(-1) - ACTION_DIM * half_log_2pi
+        nll = -torch.logsumexp(component + torch.log_softmax(logits, -1), -1).mean()
+        nll.backward()
+        optimizer.step()
+
+    return step
+
+
 def bare_step(algorithm: str, dataset: str, batch_size: int, seq_len: int) -> Callable[[], object]:
+    if algorithm == "bc_rnn_image":
+        return bare_image_step(batch_size, seq_len)
     if algorithm in SEQUENCE_ALGORITHMS:
         return bare_hierarchical_step(algorithm, batch_size, seq_len)
     if algorithm == "bcq":
@@ -461,13 +618,20 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=7)
     parser.add_argument("--steps", type=int, default=10, help="steps per method per round")
-    parser.add_argument("--batch-size", type=int, help="samples per batch (default: the preset's, 100 or 1024 for CQL)")
+    parser.add_argument(
+        "--batch-size", type=int, help="samples per batch (default: the preset's, 100 or 1024 for CQL; 4 for bc_rnn_image)"
+    )
+    parser.add_argument("--no-compiled", action="store_true", help="leave out the compiled step (train.compile=true)")
     parser.add_argument("--seq-len", type=int, default=10, help="window length of HBC/IRIS batches")
     parser.add_argument("--algorithms", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     parser.add_argument("--json", help="also write the results to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
+    print(
+        f"torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}, "
+        f"load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())}, {args.threads} threads"
+    )
 
     from manipagents.trainers import get_preset
     from manipagents.trainers.cores import cpu_bf16_unsupported_reason
@@ -479,17 +643,23 @@ def main() -> None:
     for algorithm in args.algorithms:
         for dataset in DATASETS[algorithm]:
             name = preset_name(algorithm, dataset)
-            batch_size = args.batch_size or get_preset(name).train.batch_size
+            batch_size = args.batch_size or DEFAULT_BATCH.get(algorithm) or get_preset(name).train.batch_size
             steps = {"ours": ours_step(algorithm, dataset, batch_size, args.seq_len, "fp32")}
+            if not args.no_compiled:
+                steps["compiled"] = ours_step(algorithm, dataset, batch_size, args.seq_len, "fp32", compile=True)
+            if algorithm == "bc_rnn_image":
+                steps["ours_chlast"] = ours_step(algorithm, dataset, batch_size, args.seq_len, "fp32", channels_last=True)
             if algorithm in SEQUENCE_ALGORITHMS and bf16:
                 steps["ours_bf16"] = ours_step(algorithm, dataset, batch_size, args.seq_len, "bf16")
             steps["robomimic"] = robomimic_step(algorithm, dataset, batch_size, args.seq_len)
             steps["bare"] = bare_step(algorithm, dataset, batch_size, args.seq_len)
             wall: dict[str, list[float]] = {method: [] for method in steps}
             cpu: dict[str, list[float]] = {method: [] for method in steps}
-            for step in steps.values():  # warm-up
+            for step in steps.values():  # warm-up (the compiled step compiles on its second call)
                 for _ in range(3):
                     step()
+            if "compiled" in steps:
+                print(f"{name}: compile time {steps['compiled'].trainer.compile_seconds:.1f} s (first compiled step)")
             for _ in range(args.rounds):
                 for method, step in steps.items():
                     start, start_cpu = time.perf_counter(), time.process_time()

@@ -13,6 +13,9 @@ For each model, in alternating rounds on the same torch and thread count:
   ``trainer.optimize(buffer.sample())`` — the replay buffer over a LeRobot dataset
   written to disk and memory-mapped, the loss module, fused Adam, PyTorch's native
   LSTM kernels on CPU (:mod:`manipagents.trainers.cores`);
+* compiled: the same with ``train.compile=true`` (loss forward and backward and the
+  optimiser step through ``torch.compile``; it compiles during the warm-up, and the
+  compile time is printed);
 * ours, bf16 cores (BC-RNN only): the same with ``train.precision=bf16`` (the LSTM in
   bfloat16 autocast, head, loss and optimiser in float32); on a CPU without bfloat16
   matrix support this row is left out and "bf16: unsupported on this CPU" is printed;
@@ -38,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import statistics
 import tempfile
 import time
@@ -79,7 +83,8 @@ def write_dataset(root: Path, episodes: int = 100, length: int = 150, seed: int 
 
 
 def ours(source, preset: str, device: torch.device, *overrides: str) -> tuple[Callable[[], None], Callable[[], None]]:
-    """(one trainer step including sampling, one sampling call) for ``preset``."""
+    """(one trainer step including sampling, one sampling call) for ``preset``; the step's
+    ``trainer`` attribute is the trainer."""
     from manipagents.data.replay import make_replay_buffer
     from manipagents.trainers import OfflineTrainer, apply_overrides, get_preset
     from manipagents.trainers.offline import build_parts, data_spec, observation_keys
@@ -92,10 +97,12 @@ def ours(source, preset: str, device: torch.device, *overrides: str) -> tuple[Ca
         source, parts.sample_kind, batch_size=BATCH, keys=parts.sample_keys(source), seed=0, device=device, **parts.sampler_kwargs
     )
     trainer = OfflineTrainer(config, parts, spec, train_buffer=buffer, device=device)
-    return (lambda: trainer.optimize(buffer.sample())), buffer.sample
+    step = lambda: trainer.optimize(buffer.sample())  # noqa: E731
+    step.trainer = trainer
+    return step, buffer.sample
 
 
-def robomimic_step(rnn: bool, device: torch.device) -> Callable[[], None]:
+def robomimic_step(rnn: bool, device: torch.device, batch_size: int = BATCH) -> Callable[[], None]:
     """robomimic 0.3.0's BC-RNN-GMM / BC-GMM ``train_on_batch`` on a preallocated batch."""
     import robomimic.utils.obs_utils as ObsUtils
     from robomimic.algo import algo_factory
@@ -106,7 +113,7 @@ def robomimic_step(rnn: bool, device: torch.device) -> Callable[[], None]:
         config.observation.modalities.obs.low_dim = list(LOW_DIM)
         config.algo.gmm.enabled = True
         config.algo.gmm.num_modes = MODES
-        config.train.batch_size = BATCH
+        config.train.batch_size = batch_size
         if rnn:
             config.algo.rnn.enabled = True
             config.algo.rnn.hidden_dim = 400
@@ -120,8 +127,8 @@ def robomimic_step(rnn: bool, device: torch.device) -> Callable[[], None]:
     algo = algo_factory("bc", config, shapes, ACTION_DIM, device)
     t = SEQ if rnn else 1
     batch = {
-        "obs": {k: torch.randn(BATCH, t, d) for k, d in LOW_DIM.items()},
-        "actions": torch.rand(BATCH, t, ACTION_DIM) * 2 - 1,
+        "obs": {k: torch.randn(batch_size, t, d) for k, d in LOW_DIM.items()},
+        "actions": torch.rand(batch_size, t, ACTION_DIM) * 2 - 1,
     }
     return lambda: algo.train_on_batch(algo.process_batch_for_training(batch), epoch=0)
 
@@ -171,10 +178,12 @@ def bare_step(rnn: bool, device: torch.device) -> Callable[[], None]:
 def measure(methods: dict[str, Callable[[], None]], steps: int, rounds: int, device: torch.device) -> dict[str, dict[str, float]]:
     """Median wall and CPU milliseconds per call of every method, in alternating rounds."""
     sync = torch.cuda.synchronize if device.type == "cuda" else (lambda: None)
-    for fn in methods.values():  # warm up
+    for fn in methods.values():  # warm up (the compiled step compiles on its second call)
         for _ in range(3):
             fn()
     sync()
+    if "compiled" in methods:
+        print(f"compile time {methods['compiled'].trainer.compile_seconds:.1f} s (first compiled step)")
     wall: dict[str, list[float]] = {name: [] for name in methods}
     cpu: dict[str, list[float]] = {name: [] for name in methods}
     for _ in range(rounds):
@@ -217,6 +226,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     parser.add_argument("--json", type=Path, help="also write the medians to this file")
+    parser.add_argument("--no-compiled", action="store_true", help="leave out the compiled step (train.compile=true)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -233,7 +243,11 @@ def main() -> None:
         have_robomimic = False
         print("robomimic is not installed: comparing with the bare step only")
 
-    print(f"torch {torch.__version__}, {args.threads} threads, device {device}, {source.num_frames} frames")
+    print(
+        f"torch {torch.__version__}, {args.threads} threads, device {device}, {source.num_frames} frames, "
+        f"CPU capability {torch.backends.cpu.get_cpu_capability()}, "
+        f"load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())}"
+    )
     from manipagents.trainers.cores import cpu_bf16_unsupported_reason
 
     bf16 = device.type != "cpu" or cpu_bf16_unsupported_reason() is None
@@ -244,6 +258,8 @@ def main() -> None:
         spec = MODELS[model]
         step, sample = ours(source, spec["preset"], device)
         methods: dict[str, Callable[[], None]] = {"ours": step}
+        if not args.no_compiled:
+            methods["compiled"] = ours(source, spec["preset"], device, "train.compile=true")[0]
         if spec["rnn"] and bf16:
             methods["ours (bf16 cores)"] = ours(source, spec["preset"], device, "train.precision=bf16")[0]
         if have_robomimic:

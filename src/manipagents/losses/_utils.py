@@ -2,16 +2,27 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import weakref
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import torch
-from tensordict.nn import ProbabilisticTensorDictSequential
+from tensordict import TensorDictBase
+from tensordict.nn import ProbabilisticTensorDictModule, ProbabilisticTensorDictSequential, TensorDictModule, TensorDictSequential
 from tensordict.utils import NestedKey, unravel_key
 from torch import nn
 from torch.nn import functional as F
 
-__all__ = ["TransitionKeys", "bellman_target", "cosine_distance", "is_distributional", "masked_mean", "transition_in_keys"]
+__all__ = [
+    "TransitionKeys",
+    "bellman_target",
+    "cosine_distance",
+    "actor_distribution",
+    "direct_distribution",
+    "is_distributional",
+    "masked_mean",
+    "transition_in_keys",
+]
 
 
 def masked_mean(value: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -39,6 +50,69 @@ def cosine_distance(prediction: torch.Tensor, target: torch.Tensor) -> torch.Ten
 def is_distributional(actor: nn.Module) -> bool:
     """Whether `actor` outputs an action distribution (a `ProbabilisticActor` or similar)."""
     return isinstance(actor, ProbabilisticTensorDictSequential)
+
+
+def direct_distribution(actor: nn.Module) -> Callable[[TensorDictBase], torch.distributions.Distribution] | None:
+    """`actor.get_dist` as direct calls of its networks, or None where the actor is not a plain chain.
+
+    A feed-forward actor (a `ProbabilisticTensorDictSequential` of plain `TensorDictModule` s
+    ending in its distribution module) gives the same distribution when its networks are
+    called on the entries they read and the distribution is built from their outputs,
+    without the TensorDict writes and context switches of `get_dist` (about 0.17 ms a
+    call on CPU, measured on a tiny actor). Other actors (recurrent cores, other module
+    types) return None: use `get_dist`.
+    """
+    if not isinstance(actor, ProbabilisticTensorDictSequential) or getattr(actor, "return_composite", False):
+        return None
+    *networks, head = actor.module
+    if not isinstance(head, ProbabilisticTensorDictModule):
+        return None
+    steps: list[TensorDictModule] = []
+    pending = list(networks)
+    while pending:
+        module = pending.pop(0)
+        if type(module) is TensorDictSequential:
+            pending[:0] = list(module.module)
+        elif type(module) is TensorDictModule and getattr(module, "out_to_in_map", None) is None:
+            steps.append(module)
+        else:
+            return None
+    calls = [(step.module, list(step.in_keys), list(step.out_keys)) for step in steps]
+    dist_keys = [key[-1] if isinstance(key, tuple) else key for key in head.dist_keys]
+    dist_inputs = list(zip(dist_keys, head.in_keys))
+    distribution_class, distribution_kwargs = head.distribution_class, dict(head.distribution_kwargs)
+
+    def read(tensordict: TensorDictBase, written: dict, key) -> torch.Tensor:
+        value = written[key] if key in written else tensordict.get(key, None)
+        if value is None:
+            raise KeyError(f"the actor reads {key!r}, which the batch does not hold")
+        return value
+
+    def get_dist(tensordict: TensorDictBase) -> torch.distributions.Distribution:
+        written: dict = {}
+        for module, in_keys, out_keys in calls:
+            out = module(*(read(tensordict, written, key) for key in in_keys))
+            written.update(zip(out_keys, out if isinstance(out, tuple) else (out,)))
+        kwargs = {dist_key: written[key] if key in written else tensordict.get(key, None) for dist_key, key in dist_inputs}
+        return distribution_class(**kwargs, **distribution_kwargs)
+
+    return get_dist
+
+
+_DIRECT: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def actor_distribution(actor: nn.Module, tensordict: TensorDictBase, *, select: bool = False) -> torch.distributions.Distribution:
+    """`actor.get_dist(tensordict)`, through `direct_distribution` where the actor allows it
+    (worked out once per actor; a copy of the actor gets its own). `select=True` runs
+    `get_dist` on `tensordict.select(*actor.in_keys)`, so that it writes nothing into
+    `tensordict` (the direct path never writes)."""
+    if actor not in _DIRECT:
+        _DIRECT[actor] = direct_distribution(actor)
+    get_dist = _DIRECT[actor]
+    if get_dist is not None:
+        return get_dist(tensordict)
+    return actor.get_dist(tensordict.select(*actor.in_keys) if select else tensordict)
 
 
 @dataclass

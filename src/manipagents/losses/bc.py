@@ -17,7 +17,7 @@ from tensordict.utils import NestedKey
 from torch.nn import functional as F
 from torchrl.objectives import LossModule
 
-from manipagents.losses._utils import cosine_distance, is_distributional
+from manipagents.losses._utils import actor_distribution, cosine_distance, is_distributional
 from manipagents.modules.heads import set_low_noise_eval
 from manipagents.modules.policies import is_recurrent
 
@@ -144,7 +144,7 @@ class BCLoss(LossModule):
         if target is None:
             raise KeyError(f"{type(self).__name__} needs the demonstrated action at {key!r}; found {sorted(map(str, tensordict.keys()))}")
         if self.loss_function == "nll":
-            log_prob = self.actor_network.get_dist(tensordict).log_prob(target)
+            log_prob = actor_distribution(self.actor_network, tensordict).log_prob(target)
             return -log_prob, {"log_likelihood": log_prob}
         prediction = self.actor_network(tensordict.exclude(key)).get(key, None)
         if prediction is None:

@@ -16,7 +16,7 @@ from torchrl.modules.distributions.utils import rsample_and_log_prob
 from torchrl.objectives import LossModule
 from torchrl.objectives.utils import distance_loss
 
-from manipagents.losses._utils import TransitionKeys, bellman_target, transition_in_keys
+from manipagents.losses._utils import TransitionKeys, actor_distribution, bellman_target, transition_in_keys
 from manipagents.modules.critics import QEnsemble, evaluation_mode
 
 __all__ = ["CQLLoss"]
@@ -208,7 +208,7 @@ class CQLLoss(LossModule):
 
     def _distribution(self, observation: TensorDictBase) -> torch.distributions.Distribution:
         with set_exploration_type(ExplorationType.RANDOM):
-            return self.actor_network.get_dist(observation.select(*self.actor_network.in_keys))
+            return actor_distribution(self.actor_network, observation, select=True)
 
     @torch.no_grad()
     def _proposal_actions(
@@ -259,7 +259,7 @@ class CQLLoss(LossModule):
         """
         alpha = self.log_alpha.detach().exp()
         sampled, log_prob = rsample_and_log_prob(current)
-        if self.training and self.num_updates < self.bc_start_steps:
+        if self.training and self.bc_start_steps > 0 and self.num_updates < self.bc_start_steps:
             baseline = current.log_prob(self._get(tensordict, self.tensor_keys.action))
         else:
             detached = self.qvalue_network_params.detach()

@@ -102,6 +102,14 @@ class TrainingConfig:
             `manipagents.trainers.cores`).
         init_weights: a checkpoint whose network weights the run starts from (fine-tuning:
             epochs, optimisers and RNG streams start afresh; the networks must match).
+        compile: run the loss forward and backward and the optimiser steps through
+            `torch.compile` (see `manipagents.trainers.compile`); the first step
+            compiles (seconds to minutes, reported at the end of the run). Off by
+            default: on the CPUs measured it made no step faster (benchmarks/README.md).
+        compile_mode: `torch.compile`'s mode with `compile`: `"default"`, or
+            `"reduce-overhead"` to replay the step as CUDA graphs on a GPU (no launch
+            cost per kernel; the same as `"default"` on a CPU), `"max-autotune"`,
+            `"max-autotune-no-cudagraphs"`.
     """
 
     num_epochs: int = 2000
@@ -115,6 +123,8 @@ class TrainingConfig:
     num_threads: int | None = None
     precision: Literal["fp32", "bf16"] = "fp32"
     init_weights: str | None = None
+    compile: bool = False
+    compile_mode: Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"] = "default"
 
 
 @dataclass

@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from tensordict import TensorDictBase
 from torchrl.envs import EnvBase
+from torchrl.objectives import SoftUpdate
 from tqdm.auto import tqdm
 
 from manipagents.data.errors import DatasetError
@@ -38,6 +39,7 @@ from manipagents.data.normalize import Normalizer
 from manipagents.hints import suggest
 
 from .algorithms import build_algorithm
+from .compile import CompiledStep
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
 from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict, save_config
 from .distributed import DistributedContext, init_distributed
@@ -153,6 +155,13 @@ class OfflineTrainer:
         self.step = 0
         self._env: EnvBase | None = None
         self._terms_checked = False
+        self._loss_keys = tuple(key for group in parts.optimizers for key in group.loss_keys)
+        self._update_targets = _target_updates(parts.updaters)
+        self._compiled = (
+            CompiledStep(self._forward, self._update_parameters, config.train.compile_mode) if config.train.compile else None
+        )
+        self._compile_reported = False
+        self._eager_step = True  # whether the last backward ran eagerly (the update then does too)
 
     # ------------------------------------------------------------------ loop
 
@@ -223,26 +232,55 @@ class OfflineTrainer:
         run the gradients are averaged across ranks during this backward,
         `g = (1/W) sum_r g_r`.
         """
-        out = self.model(batch)
         groups = self.parts.optimizers
-        if not self._terms_checked:
+        self._eager_step = not self._terms_checked or self._compiled is None
+        if not self._terms_checked:  # eager, whether compiled or not: the check needs the graph twice
+            out, total = self._forward(batch)
             check_terms_are_isolated(out, groups)
             self._terms_checked = True
+        elif self._compiled is not None:
+            out, total = self._compiled.forward(batch)
+        else:
+            out, total = self._forward(batch)
         for group in groups:
             group.optimizer.zero_grad(set_to_none=True)
-        total = sum(out.get(key) for group in groups for key in group.loss_keys)
         total.backward()
         return out
 
+    def _forward(self, batch: TensorDictBase) -> tuple[TensorDictBase, torch.Tensor]:
+        """The loss on `batch` and the sum of every group's terms."""
+        out = self.model(batch)
+        return out, sum(out.get(key) for key in self._loss_keys)
+
     def apply_gradients(self) -> None:
         """Clip each group's gradient norm (where it has a limit), step its optimiser, then
-        soft-update the target networks."""
+        soft-update the target networks (compiled with `train.compile`)."""
+        if not self._eager_step:
+            self._compiled.update()
+            self._report_compile_time()
+        else:
+            self._update_parameters()
+
+    def _update_parameters(self) -> None:
         for group in self.parts.optimizers:
             if group.max_grad_norm is not None:
                 torch.nn.utils.clip_grad_norm_(group.parameters, group.max_grad_norm)
             group.optimizer.step()
-        for updater in self.parts.updaters:
-            updater.step()
+        self._update_targets()
+
+    @property
+    def compile_seconds(self) -> float | None:
+        """How long the first compiled step took, compilation included (None: not compiled yet)."""
+        return None if self._compiled is None else self._compiled.compile_seconds
+
+    def _report_compile_time(self) -> None:
+        if self._compile_reported or self.compile_seconds is None:
+            return
+        self._compile_reported = True
+        text = f"compiled the training step (torch.compile, mode {self._compiled.mode}) in {self.compile_seconds:.1f} s"
+        if self.context.is_main:
+            print(text)
+            self.logger.log_text("compile", text)
 
     @torch.no_grad()
     def validate(self) -> dict[str, float]:
@@ -325,6 +363,8 @@ class OfflineTrainer:
     def _report(self) -> None:
         table = self.selection.table()
         print(f"\n{self.config.run_name}: policy selection (robomimic Sec. 4.5)\n{table}")
+        if self.compile_seconds is not None:
+            print(f"compile time: {self.compile_seconds:.1f} s (first training step, torch.compile)")
         self.logger.log_text("selection", table)
         if self.run_dir is not None:
             (self.run_dir / "selection.txt").write_text(table + "\n")
@@ -430,6 +470,30 @@ def check_terms_are_isolated(out: TensorDictBase, groups: Sequence[OptimizerGrou
                 f"optimiser(s) {reached}: a term that reads another optimiser's network must read it detached "
                 "(or through its target copy), so that one backward of all terms gives each optimiser its own gradient"
             )
+
+
+def _target_updates(updaters: Sequence[SoftUpdate]) -> Callable[[], None]:
+    """One call stepping every target updater: a `SoftUpdate` as one `torch._foreach_lerp_`
+    over its target and source tensors (what its `step()` computes, without walking its
+    TensorDicts every step), any other updater through its `step()`."""
+    lerps, others = [], []
+    for updater in updaters:
+        if type(updater) is not SoftUpdate:
+            others.append(updater)
+            continue
+        sources, targets = updater._sources, updater._targets
+        keys = list(sources.keys(True, True))
+        target_keys = [("target_" + key[0], *key[1:]) if isinstance(key, tuple) else "target_" + key for key in keys]
+        lerps.append(([targets.get(k) for k in target_keys], [sources.get(k) for k in keys], 1 - updater.eps))
+
+    def update() -> None:
+        with torch.no_grad():
+            for target, source, weight in lerps:
+                torch._foreach_lerp_(target, source, weight)
+        for updater in others:
+            updater.step()
+
+    return update
 
 
 def _mean_scalars(outputs: Sequence[TensorDictBase]) -> dict[str, float]:
@@ -585,16 +649,25 @@ def _replay_buffers(
     config: TrainConfig, parts: AlgorithmParts, source: Any, rank: int, device: torch.device, normalizer: Normalizer | None
 ):
     """The train (and validation) buffers sampling what the loss reads, normalised as configured,
-    and their generators (checkpointed)."""
+    and their generators (checkpointed).
+
+    On a CUDA device the entries the loss reads are copied to the device once, so batches
+    are gathered there (no host-to-device copy of every batch); on the CPU the buffers read
+    the memory-mapped dataset.
+    """
     from manipagents.data.replay import make_replay_buffer
 
     train_cfg = config.train
+    keys = parts.sample_keys(source)
+    on_device = device.type == "cuda"
+    if on_device:
+        source = _OnDevice(source, keys, device)
     common = dict(
         kind=parts.sample_kind,
         batch_size=train_cfg.batch_size,
         filter_key=train_cfg.filter_key,
-        keys=parts.sample_keys(source),
-        device=device,
+        keys=keys,
+        device=None if on_device else device,
         **parts.sampler_kwargs,
     )
     if train_cfg.valid_split is not None and train_cfg.valid_split not in source.splits:
@@ -616,6 +689,25 @@ def _replay_buffers(
             buffer.append_transform(normalizer)
     generators = {name: buffer.sampler.generator for name, buffer in buffers.items()}
     return train_buffer, valid_buffer, generators
+
+
+class _OnDevice:
+    """`source` with the entries `keys` (and the bookkeeping entries the samplers read) on `device`."""
+
+    def __init__(self, source: Any, keys: Sequence[Any], device: torch.device) -> None:
+        self._source = source
+        data = source.as_tensordict()
+        bookkeeping = ("episode", "frame_index", "is_init", ("next", "done"), ("next", "reward"))
+        selected = data.select(*keys, *bookkeeping, strict=False)
+        self._data = selected.apply(lambda t: t.as_subclass(torch.Tensor)).to(device)
+
+    def as_tensordict(self) -> TensorDictBase:
+        return self._data
+
+    def __getattr__(self, name: str) -> Any:
+        if name == "_source":  # not set yet (e.g. while unpickling)
+            raise AttributeError(name)
+        return getattr(self._source, name)
 
 
 def _run_dir(config: TrainConfig) -> Path:
