@@ -140,7 +140,8 @@ def worker(args: argparse.Namespace) -> None:
     from manipagents.data.replay import make_replay_buffer
     from manipagents.trainers import OfflineTrainer, apply_overrides, get_preset
     from manipagents.trainers.distributed import init_distributed
-    from manipagents.trainers.offline import _replicated_parts, data_spec, derive_seed, observation_keys
+    from manipagents.trainers.offline import _replicated_parts, data_spec, observation_keys
+    from manipagents.trainers.run_setup import derive_seed
 
     context, _ = init_distributed("cpu")
     device = torch.device("cpu")

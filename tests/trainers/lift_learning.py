@@ -18,12 +18,8 @@ from tensordict.nn import TensorDictModuleBase
 from manipagents.envs.collect import collect_dataset
 from manipagents.trainers import TrainConfig, apply_overrides, get_preset, train
 from manipagents.trainers.evaluation import RolloutPolicy, evaluate
-from manipagents.trainers.offline import (
-    OfflineTrainer,
-    build_parts,
-    make_eval_env,
-    seed_everything,
-)
+from manipagents.trainers.offline import OfflineTrainer, build_parts, make_eval_env
+from manipagents.trainers.run_setup import seed_everything
 
 EVAL_ROLLOUTS = 50
 CONTROL_ROLLOUTS = 20  # a control that must fail: at most 2 successes of 20 for a 0.1 bar

@@ -19,7 +19,8 @@ import torch._inductor.config
 from manipagents.data.replay import make_replay_buffer
 from manipagents.trainers import OfflineTrainer, get_preset
 from manipagents.trainers.config import ConfigError, apply_overrides
-from manipagents.trainers.offline import build_parts, data_spec, observation_keys, seed_everything
+from manipagents.trainers.offline import build_parts, data_spec, observation_keys
+from manipagents.trainers.run_setup import seed_everything
 
 from .synthetic import SyntheticSource
 

@@ -12,7 +12,8 @@ from manipagents.data.replay import make_replay_buffer
 from manipagents.trainers import OfflineTrainer, get_preset
 from manipagents.trainers.config import apply_overrides
 from manipagents.trainers.distributed import DistributedContext
-from manipagents.trainers.offline import build_parts, data_spec, observation_keys, seed_everything
+from manipagents.trainers.offline import build_parts, data_spec, observation_keys
+from manipagents.trainers.run_setup import seed_everything
 
 from .synthetic import SyntheticSource
 

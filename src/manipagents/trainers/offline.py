@@ -17,11 +17,9 @@ uninterrupted one (on CPU, same seed).
 
 from __future__ import annotations
 
-import random
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass
-from datetime import datetime
 from pathlib import Path
 from typing import Any
 
@@ -41,13 +39,14 @@ from manipagents.hints import suggest
 from .algorithms import build_algorithm
 from .compile import CompiledStep
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
-from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict, save_config
-from .distributed import DistributedContext, init_distributed
+from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict
+from .distributed import DistributedContext
 from .evaluation import RolloutPolicy, evaluate, record_video
-from .logging import TRAIN_KEY, VALID_KEY, RunLogger, make_logger, write_video
+from .logging import TRAIN_KEY, VALID_KEY, RunLogger, write_video
 from .cores import check_precision, configure_cores
 from .parts import AlgorithmParts, DataSpec, OptimizerGroup
 from .presets import rollout_horizon
+from .run_setup import derive_seed, load_source, run_outputs, seed_everything, training_device, with_dataset_env
 from .provenance import finish_run_record, start_run_record
 from .selection import SELECTION_TAGS, EvalResult, PolicySelection
 
@@ -515,18 +514,6 @@ def _eval_metrics(result: EvalResult) -> dict[str, float]:
     }
 
 
-def derive_seed(seed: int, *stream: int) -> int:
-    """An independent 31-bit seed for stream `stream` of run seed `seed`."""
-    return int(np.random.SeedSequence([seed, *stream]).generate_state(1)[0] & 0x7FFFFFFF)
-
-
-def seed_everything(seed: int) -> None:
-    """Seed torch, numpy and python's RNGs."""
-    torch.manual_seed(seed)
-    np.random.seed(seed % 2**32)
-    random.seed(seed)
-
-
 def observation_keys(config: TrainConfig, source: Any) -> list[str]:
     """The observation feature names the networks read, checked against the dataset."""
     names = list(config.observation.keys or DEFAULT_OBSERVATION_KEYS[config.obs_mode])
@@ -637,14 +624,6 @@ def build_parts(config: TrainConfig, spec: DataSpec, source: Any, device: torch.
     return parts
 
 
-def _load_source(config: TrainConfig) -> Any:
-    from manipagents.data import load_lerobot
-
-    if config.dataset is None:
-        raise ValueError("no dataset: set dataset=PATH (a LeRobot dataset folder)")
-    return load_lerobot(config.dataset, cache_dir=config.dataset_cache)
-
-
 def _replay_buffers(
     config: TrainConfig, parts: AlgorithmParts, source: Any, rank: int, device: torch.device, normalizer: Normalizer | None
 ):
@@ -710,42 +689,13 @@ class _OnDevice:
         return getattr(self._source, name)
 
 
-def _run_dir(config: TrainConfig) -> Path:
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    root = Path(config.output_dir) / config.run_name
-    run_dir = root / stamp
-    suffix = 1
-    while run_dir.exists():
-        run_dir = root / f"{stamp}-{suffix}"
-        suffix += 1
-    run_dir.mkdir(parents=True)
-    return run_dir
-
-
-def _training_device(config: TrainConfig) -> tuple[DistributedContext, torch.device]:
-    """This process's place in a data-parallel run and its device; sets `train.num_threads`."""
-    context, device = init_distributed(config.device)
-    device = device or torch.device(config.device or ("cuda" if torch.cuda.is_available() else "cpu"))
-    if config.train.num_threads is not None:
-        torch.set_num_threads(config.train.num_threads)
-    return context, device
-
-
-def _with_dataset_env(config: TrainConfig, source: Any) -> TrainConfig:
-    """`config` with `env` read from the dataset's metadata when it names none."""
-    if config.env is not None:
-        return config
-    name = getattr(source, "meta", {}).get("env", {}).get("name")
-    return apply_overrides(config, [f"env={name}"]) if name else config
-
-
 def _load_source_once_per_machine(config: TrainConfig, context: DistributedContext) -> Any:
     """The dataset, converted into the cache by local rank 0 before the other ranks on its
     machine open the cached copy (so no two processes convert it at once)."""
     if context.local_rank == 0:
-        source = _load_source(config)
+        source = load_source(config)
     context.barrier()
-    return source if context.local_rank == 0 else _load_source(config)
+    return source if context.local_rank == 0 else load_source(config)
 
 
 def _shared_result(result: TrainResult, context: DistributedContext) -> TrainResult:
@@ -767,22 +717,6 @@ def _replicated_parts(
         parts.loss.load_state_dict(load_checkpoint(config.train.init_weights, device)["model"])
     seed_everything(derive_seed(config.seed, 0, context.rank))
     return parts
-
-
-def _run_outputs(
-    config: TrainConfig, context: DistributedContext, run_dir: str | Path | None, *, log_hparams: bool
-) -> tuple[Path | None, RunLogger]:
-    """The run folder (with `config.json`) and the metric logger; nothing is written off rank 0."""
-    if not context.is_main:
-        return None, RunLogger(None)
-    folder = Path(run_dir) if run_dir is not None else _run_dir(config)
-    folder.mkdir(parents=True, exist_ok=True)
-    save_config(config, folder / "config.json")
-    backend = make_logger(config.logging.backend, exp_name="logs", log_dir=folder, project=config.logging.project)
-    logger = RunLogger(backend, folder / "learning_curves.png" if config.logging.plot else None)
-    if log_hparams:
-        logger.log_hparams(config_to_dict(config))
-    return folder, logger
 
 
 def _env_factories(
@@ -845,15 +779,15 @@ def train(
     Runs data-parallel when launched by `torchrun` (see
     `manipagents.trainers.distributed`).
     """
-    context, device = _training_device(config)
+    context, device = training_device(config)
     check_precision(config.train.precision, device)
     source = source if source is not None else _load_source_once_per_machine(config, context)
-    config = _with_dataset_env(config, source)
+    config = with_dataset_env(config, source)
     spec = data_spec(source, observation_keys(config, source))
     parts = _replicated_parts(config, spec, source, device, context, init_weights=checkpoint is None)
     normalizer = make_normalizer(config, source, spec)
     train_buffer, valid_buffer, generators = _replay_buffers(config, parts, source, context.rank, device, normalizer)
-    folder, logger = _run_outputs(config, context, run_dir, log_hparams=checkpoint is None)
+    folder, logger = run_outputs(config, context, run_dir, log_hparams=checkpoint is None)
     if folder is not None:
         start_run_record(folder, config, source, resumed=checkpoint is not None)
     factory, video_factory = _env_factories(config, parts, spec, env_factory, wants_rollouts=context.is_main)

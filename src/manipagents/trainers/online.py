@@ -51,17 +51,9 @@ from .collectors import collected_batches, make_collector
 from .config import TrainConfig, apply_overrides, config_from_dict, config_to_dict
 from .evaluation import RolloutPolicy, record_video
 from .logging import TRAIN_KEY, RunLogger, write_video
-from .offline import (
-    TrainResult,
-    _load_source,
-    _run_outputs,
-    _training_device,
-    _with_dataset_env,
-    build_parts,
-    derive_seed,
-    seed_everything,
-)
+from .offline import TrainResult, build_parts
 from .parts import AlgorithmParts, DataSpec, OptimizerGroup
+from .run_setup import derive_seed, load_source, run_outputs, seed_everything, training_device, with_dataset_env
 from .provenance import finish_run_record, start_run_record
 from .selection import EvalResult, PolicySelection
 
@@ -706,11 +698,11 @@ def train_online(
         checkpoint: a loaded checkpoint to continue from (see `resume_online`).
         run_dir: the run folder (default: a new `output_dir/run_name/<timestamp>`).
     """
-    _, device = _training_device(config)
+    _, device = training_device(config)
     if device.type != "cpu":
         raise ValueError(f"the online trainer runs on the CPU (device={config.device!r}); set device=cpu")
-    source = source if source is not None else _load_source(config)
-    config = _with_dataset_env(config, source)
+    source = source if source is not None else load_source(config)
+    config = with_dataset_env(config, source)
     spec = _probe_spec(config)
     seed_everything(config.seed)
     parts = build_parts(config, spec, source, device)
@@ -724,7 +716,7 @@ def train_online(
     _check_envs(factories, spec)
     from manipagents.trainers.distributed import DistributedContext
 
-    folder, logger = _run_outputs(config, DistributedContext(), run_dir, log_hparams=checkpoint is None)
+    folder, logger = run_outputs(config, DistributedContext(), run_dir, log_hparams=checkpoint is None)
     if folder is not None:
         start_run_record(folder, config, source, resumed=checkpoint is not None)
     trainer = OnlineTrainer(
