@@ -66,6 +66,38 @@ def test_learning_curves_plot_success_and_validation_loss(tmp_path, monkeypatch)
     assert labels == {"validation": [3.0, 2.0, 2.5], "training": [3.5, 2.5, 1.5]}
 
 
+def test_online_learning_curves_plot_success_return_and_stage_against_env_frames(tmp_path, monkeypatch):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    history = [
+        {"epoch": 1.0, "frames": 400.0, "train/loss": 3.0, "episode/task_return": 0.5},
+        {"epoch": 2.0, "frames": 800.0, "episode/task_return": 1.5, "eval/success_rate": 0.1, "eval/return": 0.2, "eval/stage": 0.4},
+        {"epoch": 3.0, "frames": 1200.0, "eval/success_rate": 0.3, "eval/return": 0.6, "eval/stage": 1.1},
+    ]
+    captured = {}
+    original = plt.Figure.savefig
+
+    def capture(fig, *args, **kwargs):
+        captured["axes"] = fig.axes
+        return original(fig, *args, **kwargs)
+
+    monkeypatch.setattr(plt.Figure, "savefig", capture)
+    plot_learning_curves(history, tmp_path / "c.png")
+    success_ax, return_ax = captured["axes"]
+    (success_line,) = success_ax.lines
+    assert list(success_line.get_xdata()) == [800.0, 1200.0] and list(success_line.get_ydata()) == [0.1, 0.3]
+    curves = {line.get_label(): (list(line.get_xdata()), list(line.get_ydata())) for line in return_ax.lines}
+    assert curves == {
+        "evaluation return": ([800.0, 1200.0], [0.2, 0.6]),
+        "evaluation mean stage": ([800.0, 1200.0], [0.4, 1.1]),
+        "training episodes' return": ([400.0, 800.0], [0.5, 1.5]),
+    }
+    assert success_ax.get_xlabel() == return_ax.get_xlabel() == "env frames"
+
+
 def test_unknown_backend_is_rejected(tmp_path):
     with pytest.raises(ValueError, match="unknown logging backend 'mlflw'"):
         make_logger("mlflw", exp_name="x", log_dir=tmp_path)

@@ -280,31 +280,44 @@ def _purge_tensorboard(writer: Any, first_step: int) -> None:
 
 
 def plot_learning_curves(history: Sequence[Mapping[str, float]], path: str | Path, *, title: str | None = None) -> Path:
-    """Success rate vs epoch and validation loss vs epoch, side by side (robomimic Fig. G.1).
+    """Success rate and, beside it, the losses (offline) or the returns (online) of a run's history.
 
-    The training loss is drawn (dashed) next to the validation loss when present.
+    Offline runs (robomimic Fig. G.1): success rate and validation loss against the epoch,
+    the training loss dashed beside it. Online runs (their rows hold `frames`, Zhu et al.
+    Fig. 4): success rate and the evaluation's task return and mean highest stage against
+    env frames, the training episodes' task return (`episode/task_return`) dashed beside them.
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    online = any("frames" in row for row in history)
+    x_key, x_label = ("frames", "env frames") if online else ("epoch", "epoch")
+
     def series(key: str) -> tuple[np.ndarray, np.ndarray]:
-        points = [(row["epoch"], row[key]) for row in history if key in row and math.isfinite(row[key])]
+        points = [(row[x_key], row[key]) for row in history if key in row and x_key in row and math.isfinite(row[key])]
         return (np.array([p[0] for p in points]), np.array([p[1] for p in points]))
 
-    fig, (ax_success, ax_loss) = plt.subplots(1, 2, figsize=(10, 3.8))
-    epochs, success = series(SUCCESS_KEY)
-    ax_success.plot(epochs, success, marker="o", markersize=3)
-    ax_success.set(xlabel="epoch", ylabel="success rate", ylim=(-0.02, 1.02), title="Success rate")
-    for key, style, label in ((VALID_KEY, "-", "validation"), (TRAIN_KEY, "--", "training")):
-        x, y = series(key)
-        if len(x):
-            ax_loss.plot(x, y, style, label=label)
-    ax_loss.set(xlabel="epoch", ylabel="loss", title="Validation loss")
-    if ax_loss.lines:
-        ax_loss.legend()
-    for ax in (ax_success, ax_loss):
+    fig, (ax_success, ax_right) = plt.subplots(1, 2, figsize=(10, 3.8))
+    x, success = series(SUCCESS_KEY)
+    ax_success.plot(x, success, marker="o", markersize=3)
+    ax_success.set(xlabel=x_label, ylabel="success rate", ylim=(-0.02, 1.02), title="Success rate")
+    if online:
+        curves = (("eval/return", "-", "evaluation return"), ("eval/stage", "-", "evaluation mean stage"),
+                  ("episode/task_return", "--", "training episodes' return"))
+        right = dict(xlabel=x_label, ylabel="task return / stage", title="Task return and stage")
+    else:
+        curves = ((VALID_KEY, "-", "validation"), (TRAIN_KEY, "--", "training"))
+        right = dict(xlabel=x_label, ylabel="loss", title="Validation loss")
+    for key, style, label in curves:
+        xs, ys = series(key)
+        if len(xs):
+            ax_right.plot(xs, ys, style, label=label)
+    ax_right.set(**right)
+    if ax_right.lines:
+        ax_right.legend()
+    for ax in (ax_success, ax_right):
         ax.grid(alpha=0.3)
     if title:
         fig.suptitle(title)
