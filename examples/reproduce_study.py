@@ -9,7 +9,8 @@ mean ± population standard deviation (`statistics.pstdev`) over seeds.
 Each run's record goes to `--out/<algorithm>-<dataset>-s<seed>.json`: the study's
 command next to the run folder's `run.json` (the run's command, resolved config, dataset
 recipe version, commit, versions, machine and every evaluation; see
-`manipagents.trainers.provenance`). The table is computed from those files only and
+`manipagents.trainers.provenance`), with this machine's folders written as names that hold
+on every machine (`.` for the working folder, `$MANIPAGENTS_CACHE`, `~`). The table is computed from those files only and
 written to `--out/<algorithms>_<datasets>.md`; `--tabulate` recomputes it from record
 files or folders. A cell uses its run records; older result lists that hold scores only
 fill the cells without any, marked †. Run folders go to `--runs`.
@@ -37,7 +38,7 @@ from typing import Any
 
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.trainers import add_budget_arguments, budget_overrides
-from manipagents.trainers.provenance import read_run_record
+from manipagents.trainers.provenance import portable_record, read_run_record
 
 TASKS = {"lift": "Lift", "can": "PickPlaceCan", "square": "NutAssemblySquare"}
 # the paper uses the PH hyperparameters for its Can-Paired dataset's proficient operator
@@ -96,7 +97,7 @@ def run_one(job: dict) -> dict:
         "run": read_run_record(result.run_dir),
     }
     path = job["out"] / f"{job['algorithm']}-{job['dataset']}-s{job['seed']}.json"
-    path.write_text(json.dumps(record, indent=1) + "\n")
+    path.write_text(json.dumps(portable_record(record, Path.cwd()), indent=1) + "\n")
     return record
 
 

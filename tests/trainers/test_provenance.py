@@ -150,3 +150,25 @@ def test_an_incomplete_record_is_named(tmp_path):
     (tmp_path / "run.json").write_text("{not json")
     with pytest.raises(ValueError, match=r"run\.json: not a readable run record"):
         read_run_record(tmp_path / "run.json")
+
+
+def test_portable_records_name_the_folders_of_this_machine_only_where_a_path_starts(tmp_path, monkeypatch):
+    from manipagents.trainers.provenance import portable_record
+
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("MANIPAGENTS_CACHE", str(cache))
+    root = tmp_path / "repo"
+    record = {
+        "cwd": str(root),
+        "argv": ["train.py", f"dataset={cache}/Lift-ph", f"output_dir={root}/runs"],
+        "dataset": {"path": f"{cache}/Lift-ph", "seed": 0},
+        "sibling": f"{root}-old/x",  # another folder whose name starts like the root's
+        "text": f"ran in {root}/runs and {tmp_path}/elsewhere",
+    }
+    assert portable_record(record, root) == {
+        "cwd": ".",
+        "argv": ["train.py", "dataset=$MANIPAGENTS_CACHE/Lift-ph", "output_dir=./runs"],
+        "dataset": {"path": "$MANIPAGENTS_CACHE/Lift-ph", "seed": 0},
+        "sibling": f"{root}-old/x",
+        "text": f"ran in ./runs and {tmp_path}/elsewhere",
+    }

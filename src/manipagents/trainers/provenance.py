@@ -35,6 +35,7 @@ import importlib.metadata
 import json
 import os
 import platform
+import re
 import subprocess
 import sys
 from datetime import datetime, timezone
@@ -54,6 +55,7 @@ __all__ = [
     "read_run_record",
     "git_state",
     "machine_state",
+    "portable_record",
 ]
 
 RUN_RECORD = "run.json"
@@ -198,3 +200,31 @@ def read_run_record(folder: str | Path) -> dict[str, Any]:
     if missing:
         raise ValueError(f"{path}: run record lacks {', '.join(missing)} (expected the fields {', '.join(RECORD_FIELDS)})")
     return record
+
+
+def portable_record(record: Any, root: str | Path) -> Any:
+    """`record` (any JSON value) with this machine's folders in its strings replaced by names
+    that hold on every machine, for records committed beside a project: `root` (e.g. the
+    repository) becomes `.`, the dataset cache `$MANIPAGENTS_CACHE`, the home folder `~`.
+
+    >>> portable_record({"cwd": "/home/me/repo", "out": ["/home/me/repo/runs/a"]}, "/home/me/repo")
+    {'cwd': '.', 'out': ['./runs/a']}
+    """
+    from manipagents.data.cache import resolve_cache_dir
+
+    folders = ((Path(root).resolve(), "."), (resolve_cache_dir(None), "$MANIPAGENTS_CACHE"), (Path.home(), "~"))
+    # a folder's name where it starts a path: at the string's start or after a space or `=`
+    patterns = [(re.compile(rf"(^|(?<=[\s=])){re.escape(str(folder))}(?=/|$|\s)"), name) for folder, name in folders]
+
+    def portable(value: Any) -> Any:
+        if isinstance(value, str):
+            for pattern, name in patterns:
+                value = pattern.sub(lambda _, name=name: name, value)
+            return value
+        if isinstance(value, dict):
+            return {key: portable(item) for key, item in value.items()}
+        if isinstance(value, list):
+            return [portable(item) for item in value]
+        return value
+
+    return portable(record)
