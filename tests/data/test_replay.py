@@ -169,3 +169,18 @@ def test_bad_requests_raise_dataset_errors(kwargs, message):
     kind = kwargs.pop("kind")
     with pytest.raises(DatasetError, match=message):
         make_replay_buffer(src, kind, batch_size=2, **kwargs)
+
+
+@pytest.mark.parametrize("kind", ["step", "sequence", "transition"])
+def test_a_storage_device_holds_a_copy_of_the_sampled_entries_and_samples_the_same(kind):
+    # on a GPU the copy saves a host-to-device transfer per batch; on the CPU the same path
+    # must sample the same batches from its own copy
+    src = RowSource([5, 3, 12])
+    keys = [("observation", "state"), "action"]
+    plain = make_replay_buffer(src, kind, batch_size=32, seq_len=4, keys=keys, seed=3).sample()
+    shared = make_replay_buffer(src, kind, batch_size=32, seq_len=4, keys=keys, seed=3)
+    copied = make_replay_buffer(src, kind, batch_size=32, seq_len=4, keys=keys, seed=3, storage_device="cpu")
+    src.td["action"].add_(1000.0)  # the copy does not see later changes of the dataset; the shared pages do
+    batch = copied.sample()
+    assert torch.equal(batch["action"], plain["action"]) and torch.equal(batch["observation", "state"], plain["observation", "state"])
+    assert torch.equal(shared.sample()["action"], plain["action"] + 1000.0)

@@ -241,6 +241,7 @@ def make_replay_buffer(
     filter_key: str | None = None,
     keys: Sequence[NestedKey] | None = None,
     device: torch.device | str | None = None,
+    storage_device: torch.device | str | None = None,
     seed: int | None = None,
     prefetch: int | None = None,
 ) -> TensorDictReplayBuffer:
@@ -262,6 +263,9 @@ def make_replay_buffer(
         keys: restrict the sampled entries to these keys (faster); the bookkeeping keys
             the sampler needs are always kept.
         device: move batches to this device (pinned, non-blocking copies on CUDA).
+        storage_device: copy the sampled entries (`keys` and the bookkeeping entries) to
+            this device once, so that batches are gathered there: on a GPU, no
+            host-to-device copy of every batch (None: sample the memory-mapped dataset).
         seed: seed of the sampler's generator (None: torch's global RNG).
         prefetch: number of batches to prepare in background threads.
     """
@@ -282,6 +286,8 @@ def make_replay_buffer(
     data = source.as_tensordict()
     if keys is not None:
         data = _select(data, keys)
+    if storage_device is not None:
+        data = data.apply(lambda t: t.as_subclass(torch.Tensor).to(storage_device, copy=True))
     spec = SampleSpec(
         kind=kind,
         seq_len=seq_len if kind in ("sequence", "subgoal") else 1,

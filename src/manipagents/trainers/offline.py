@@ -639,14 +639,13 @@ def _replay_buffers(
     train_cfg = config.train
     keys = parts.sample_keys(source)
     on_device = device.type == "cuda"
-    if on_device:
-        source = _OnDevice(source, keys, device)
     common = dict(
         kind=parts.sample_kind,
         batch_size=train_cfg.batch_size,
         filter_key=train_cfg.filter_key,
         keys=keys,
         device=None if on_device else device,
+        storage_device=device if on_device else None,
         **parts.sampler_kwargs,
     )
     if train_cfg.valid_split is not None and train_cfg.valid_split not in source.splits:
@@ -668,25 +667,6 @@ def _replay_buffers(
             buffer.append_transform(normalizer)
     generators = {name: buffer.sampler.generator for name, buffer in buffers.items()}
     return train_buffer, valid_buffer, generators
-
-
-class _OnDevice:
-    """`source` with the entries `keys` (and the bookkeeping entries the samplers read) on `device`."""
-
-    def __init__(self, source: Any, keys: Sequence[Any], device: torch.device) -> None:
-        self._source = source
-        data = source.as_tensordict()
-        bookkeeping = ("episode", "frame_index", "is_init", ("next", "done"), ("next", "reward"))
-        selected = data.select(*keys, *bookkeeping, strict=False)
-        self._data = selected.apply(lambda t: t.as_subclass(torch.Tensor)).to(device)
-
-    def as_tensordict(self) -> TensorDictBase:
-        return self._data
-
-    def __getattr__(self, name: str) -> Any:
-        if name == "_source":  # not set yet (e.g. while unpickling)
-            raise AttributeError(name)
-        return getattr(self._source, name)
 
 
 def _load_source_once_per_machine(config: TrainConfig, context: DistributedContext) -> Any:
