@@ -140,7 +140,7 @@ def test_an_epoch_is_steps_per_epoch_steps_of_world_size_times_batch_size(ranks)
         assert r["sampled"] == [BATCH] * (4 * STEPS)
     # the first epoch equals M single-process steps on the W*B samples both ranks drew
     from manipagents.trainers.offline import build_parts, data_spec, observation_keys
-from manipagents.trainers.run_setup import seed_everything
+    from manipagents.trainers.run_setup import seed_everything
 
     source = SyntheticSource()
     config = tiny_config(BC[0], "unused", *BC[1:])
