@@ -123,7 +123,7 @@ def table(records: list[dict[str, Any]], variants: list[str]) -> str:
         success = [late(r, "eval/success_rate") for r in runs]
         stage = [late(r, "eval/stage") for r in runs]
         best = [max(e["eval/success_rate"] for e in r["evaluations"]) for r in runs]
-        per_seed = " / ".join(f"{100 * s:.0f}" for s in success)
+        per_seed = " / ".join(f"{100 * s:.1f}" for s in success)
         seeds = ",".join(str(r["seed"]) for r in runs)
         lines.append(f"| {variant} | {_cell(success, 100)} | {_cell(stage, digits=2)} | {_cell(best, 100)} | {per_seed} | {seeds} |")
     return "\n".join(lines)

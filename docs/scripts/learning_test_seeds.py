@@ -21,11 +21,12 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[2]
 RECIPES = {"bcq": "mg", "cql": "mg"}  # the rest train on proficient demonstrations
+EPISODES = {"gail_ppo": 30}  # Zhu et al.'s 30 demonstrations; the offline tests use 100
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("name", help="test function stem: bc, bc_rnn, hbc, iris, bcq (scores) or cql (gaps)")
+    parser.add_argument("name", help="test function stem: bc, bc_rnn, hbc, iris, bcq, gail_ppo (scores) or cql (gaps)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--mkldnn", choices=("on", "off"), default="on", help="oneDNN kernels on or off")
     parser.add_argument("--runs", type=Path, default=Path("runs/learning_tests"), help="where the run folders go")
@@ -40,7 +41,7 @@ def main() -> None:
     from tests.trainers import test_learning
 
     run = getattr(test_learning, f"{args.name}_scores", None) or getattr(test_learning, f"{args.name}_gaps")
-    dataset = cached_demonstrations("Lift", RECIPES.get(args.name, "ph"), 100)
+    dataset = cached_demonstrations("Lift", RECIPES.get(args.name, "ph"), EPISODES.get(args.name, 100))
     start = time.time()
     scores = run(dataset, args.runs / f"{args.name}-s{args.seed}-mkldnn_{args.mkldnn}", args.seed)
     record = {

@@ -1,6 +1,6 @@
 """Learning end to end on Lift: BC, BC-RNN, HBC and IRIS from proficient demonstrations,
-BCQ and CQL from machine-generated rollouts of mostly failing policies, each against a
-control that must fail.
+BCQ and CQL from machine-generated rollouts of mostly failing policies, GAIL + PPO online
+from 30 demonstrations, each against a control that must fail.
 
 Every rollout test scores its final weights with 50 rollouts from fixed initial states
 (`lift_learning.success_rate`), never the best of a few evaluations. The `*_scores` and
@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from .lift_learning import (
+    EVAL_SEED,
     lift_config,
     lift_dataset,
     success_rate,
@@ -28,6 +29,12 @@ from .lift_learning import (
 @pytest.fixture(scope="module")
 def lift_ph(tmp_path_factory) -> Path:
     return lift_dataset(tmp_path_factory.mktemp("lift"), "ph")
+
+
+@pytest.fixture(scope="module")
+def lift_ph_30(tmp_path_factory) -> Path:
+    """Zhu et al.'s demonstration budget: 30 proficient episodes."""
+    return lift_dataset(tmp_path_factory.mktemp("lift"), "ph", episodes=30)
 
 
 @pytest.fixture(scope="module")
@@ -188,3 +195,72 @@ def test_bcq_value_ranking_learns_lift_from_machine_generated_data(lift_mg, tmp_
     ranked = sum(r["ranked"] for r in runs) / len(runs)
     single = sum(r["one_proposal"] for r in runs) / len(runs)
     assert ranked >= single + 0.15, runs
+
+
+# ---------------------------------------------------------------------------- GAIL + PPO
+
+# A CI budget of the gail_ppo/low_dim/lift preset: 65,536 env frames (Zhu et al. train for
+# millions), clipped PPO with GAE over 16 envs x 32 steps, a feed-forward core (the LSTM
+# learns the same at twice the time per frame) and 50 updates per batch at 3e-4. At this
+# budget neither variant lifts the cube reliably from random initial states
+# (docs/algorithms/gail-ppo.md); what separates them is the first stage: the GAIL reward,
+# read from the object features (cube pose, gripper-to-cube displacement), draws the
+# gripper to the cube and keeps it there as in the demonstrations, while RL only on the
+# staged reward learns from the curriculum's demonstration states but, from a random
+# initial state, moves the gripper away from the cube.
+GAIL_PPO_BUDGET = [
+    "algo.total_frames=65536",
+    "algo.num_envs=16",
+    "algo.window=32",
+    "algo.ppo_loss=clip",
+    "algo.estimator=gae",
+    "algo.lstm_hidden=null",
+    "algo.policy_lr=3e-4",
+    "algo.ppo_updates=50",
+    "eval.every_epochs=0",
+    "eval.terminate_on_success=false",
+    "train.num_threads=1",
+]
+GAIL_PPO_ROLLOUTS = 20
+
+
+def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict[str, float]:
+    """Mean gripper-to-cube distance (m) of the final weights over `rollouts` full-length episodes
+    from Lift's random initial states (mean action), and the share reaching each stage."""
+    from torchrl.envs.utils import ExplorationType, set_exploration_type
+
+    from manipagents.trainers import load_policy
+
+    loaded = load_policy(run_dir / "checkpoints" / "last.pt")
+    env = loaded.make_env(rollouts, seed=EVAL_SEED)
+    horizon = loaded.config.algo.episode_length
+    try:
+        with torch.no_grad(), set_exploration_type(ExplorationType.DETERMINISTIC):
+            rollout = env.rollout(horizon, loaded.policy, break_when_any_done=False)
+    finally:
+        env.close()
+    assert rollout.shape == (rollouts, horizon), "an episode ended early"
+    distance = rollout["next", "observation", "object"][..., 7:10].norm(dim=-1)  # Lift: eef - cube
+    stage = rollout["next", "stage"].squeeze(-1).amax(-1)
+    return {"distance": float(distance.mean()), "reach": float((stage >= 1).float().mean()), "lift": float((stage >= 2).float().mean())}
+
+
+def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, dict[str, float]]:
+    """The full model (hybrid reward, lam 0.5) and RL only (lam 0) on Lift from 30 demonstrations:
+    the gripper-to-cube distance and stage rates of each one's final weights."""
+    from manipagents.trainers.online import train_online
+
+    results = {}
+    for name, lam in (("full", 0.5), ("rl_only", 0.0)):
+        config = lift_config(dataset, out / name, "gail_ppo/low_dim/lift", [*GAIL_PPO_BUDGET, f"algo.lam={lam}"], seed=seed)
+        assert config.algo.curriculum and config.algo.discriminator_keys == ("observation.object",)
+        results[name] = gripper_to_cube(train_online(config).run_dir)
+    return results
+
+
+@pytest.mark.slow
+def test_the_hybrid_reward_draws_the_gripper_to_the_cube_where_rl_only_drifts_away(lift_ph_30, tmp_path):
+    scores = gail_ppo_scores(lift_ph_30, tmp_path)
+    full, rl_only = scores["full"]["distance"], scores["rl_only"]["distance"]
+    # measured over seeds 0-4 (docs/results/learning_tests.jsonl): see docs/algorithms/gail-ppo.md
+    assert full <= 0.6 * rl_only, scores
