@@ -44,6 +44,23 @@ def test_console_script_lists_its_subcommands(launcher):
     assert "{info,convert,collect,train}" in out
 
 
+@pytest.mark.parametrize("argv", [["--help"], ["info", "--help"], ["convert", "robomimic", "--help"]])
+def test_the_command_and_its_light_subcommands_do_not_import_torch_or_mujoco(argv):
+    code = (
+        "import sys\nfrom manipagents.cli import main\n"
+        f"try:\n    main({argv!r})\nexcept SystemExit:\n    pass\n"
+        "print('heavy:', sorted({'torch', 'mujoco', 'torchrl'} & set(sys.modules)))"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip().endswith("heavy: []"), out
+
+
+@pytest.mark.parametrize("command, option", [("train", "--print-config"), ("collect", "--episodes")])
+def test_a_heavy_subcommand_still_lists_its_own_options(command, option):
+    out = subprocess.run([_installed_script(), command, "--help"], capture_output=True, text=True, check=True).stdout
+    assert out.startswith(f"usage: manipagents {command} ") and option in out
+
+
 def test_info_prints_the_dataset_summary(tmp_path):
     from tests.data.fixtures import write_our_dataset
 

@@ -55,8 +55,22 @@ def _convert(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The argument parser of the `manipagents` command."""
+# subcommands whose arguments live in modules that import torch and MuJoCo: (module, add, run, help)
+_HEAVY = {
+    "collect": ("manipagents.envs.collect", "add_collect_arguments", "run_collect",
+                "collect a dataset with the scripted demonstrators"),
+    "train": ("manipagents.trainers.cli", "add_train_arguments", "run_train",
+              "train an agent on a dataset (config or preset, key=value overrides)"),
+}
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The argument parser of the `manipagents` command.
+
+    With `command` set to one subcommand, the other heavy subcommands (`collect`, `train`)
+    are listed by name and help only, so that `manipagents --help` and `manipagents info`
+    do not import torch and MuJoCo; None builds every subcommand in full.
+    """
     parser = argparse.ArgumentParser(prog="manipagents", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
 
@@ -73,26 +87,31 @@ def build_parser() -> argparse.ArgumentParser:
     robomimic.add_argument("--image-mode", choices=("video", "image"), default="video")
     robomimic.set_defaults(func=_convert)
 
-    _mount(sub, "collect", "manipagents.envs.collect", "add_collect_arguments", "run_collect",
-                  "collect a dataset with the scripted demonstrators")
-    _mount(sub, "train", "manipagents.trainers.cli", "add_train_arguments", "run_train",
-                  "train an agent on a dataset (config or preset, key=value overrides)")
+    for name, (module, add, run, help) in _HEAVY.items():
+        subparser = sub.add_parser(name, help=help)
+        if command is None or command == name:
+            _mount(subparser, module, add, run)
     return parser
 
 
-def _mount(sub, name: str, module: str, add: str, run: str, help: str) -> None:
-    """Add subcommand `name` whose arguments and action live in `module`."""
+def _mount(parser: argparse.ArgumentParser, module: str, add: str, run: str) -> None:
+    """Give `parser` the arguments and the action that live in `module`."""
     import importlib
 
     mod = importlib.import_module(module)
-    parser = sub.add_parser(name, help=help)
     getattr(mod, add)(parser)
     parser.set_defaults(func=getattr(mod, run))
 
 
+def _command(argv: Sequence[str]) -> str:
+    """The subcommand `argv` names (its first argument that is not an option), or "" for none."""
+    return next((arg for arg in argv if not arg.startswith("-")), "")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `manipagents` console script."""
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(_command(argv)).parse_args(argv)
     return int(args.func(args) or 0)
 
 
