@@ -245,22 +245,46 @@ def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict
     return {"distance": float(distance.mean()), "reach": float((stage >= 1).float().mean()), "lift": float((stage >= 2).float().mean())}
 
 
+def gail_ppo_run(dataset: Path, out: Path, seed: int, lam: float, *overrides: str) -> dict[str, float]:
+    """One `GAIL_PPO_BUDGET` run of `gail_ppo/low_dim/lift` with weight `lam` of the GAIL reward:
+    its final weights' gripper-to-cube distance and stage rates."""
+    from manipagents.trainers.online import train_online
+
+    config = lift_config(dataset, out, "gail_ppo/low_dim/lift", [*GAIL_PPO_BUDGET, f"algo.lam={lam}", *overrides], seed=seed)
+    assert config.algo.curriculum and config.algo.discriminator_keys == ("observation.object",)
+    return gripper_to_cube(train_online(config).run_dir)
+
+
 def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, dict[str, float]]:
     """The full model (hybrid reward, lam 0.5) and RL only (lam 0) on Lift from 30 demonstrations:
     the gripper-to-cube distance and stage rates of each one's final weights."""
-    from manipagents.trainers.online import train_online
+    return {name: gail_ppo_run(dataset, out / name, seed, lam) for name, lam in (("full", 0.5), ("rl_only", 0.0))}
 
-    results = {}
-    for name, lam in (("full", 0.5), ("rl_only", 0.0)):
-        config = lift_config(dataset, out / name, "gail_ppo/low_dim/lift", [*GAIL_PPO_BUDGET, f"algo.lam={lam}"], seed=seed)
-        assert config.algo.curriculum and config.algo.discriminator_keys == ("observation.object",)
-        results[name] = gripper_to_cube(train_online(config).run_dir)
-    return results
+
+@pytest.fixture(scope="module")
+def lift_gail_ppo(lift_ph_30, tmp_path_factory) -> dict[str, dict[str, float]]:
+    return gail_ppo_scores(lift_ph_30, tmp_path_factory.mktemp("gail_ppo"))
 
 
 @pytest.mark.slow
-def test_the_hybrid_reward_draws_the_gripper_to_the_cube_where_rl_only_drifts_away(lift_ph_30, tmp_path):
-    scores = gail_ppo_scores(lift_ph_30, tmp_path)
-    full, rl_only = scores["full"]["distance"], scores["rl_only"]["distance"]
+def test_the_hybrid_reward_draws_the_gripper_to_the_cube_where_rl_only_drifts_away(lift_gail_ppo):
+    full, rl_only = lift_gail_ppo["full"]["distance"], lift_gail_ppo["rl_only"]["distance"]
     # measured over seeds 0-4 (docs/results/learning_tests.jsonl): see docs/algorithms/gail-ppo.md
-    assert full <= 0.6 * rl_only, scores
+    assert full <= 0.6 * rl_only, lift_gail_ppo
+
+
+@pytest.fixture
+def local_ray():
+    """A Ray instance of this machine only (loopback, 2 CPUs, no dashboard), shut down after the test."""
+    ray = pytest.importorskip("ray", reason="the Ray backend needs the distributed extra")
+    ray.init(num_cpus=2, include_dashboard=False, address="local", _node_ip_address="127.0.0.1", log_to_driver=False)
+    yield ray
+    ray.shutdown()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1200)
+def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_gail_ppo, lift_ph_30, local_ray, tmp_path):
+    # the same 16 envs, stepped by two Ray workers of 8 instead of one local collector
+    two = gail_ppo_run(lift_ph_30, tmp_path, 0, 0.5, "collector.backend=ray", "collector.num_workers=2")
+    assert two["distance"] <= 0.6 * lift_gail_ppo["rl_only"]["distance"], (two, lift_gail_ppo)
