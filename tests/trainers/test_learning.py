@@ -61,9 +61,16 @@ BC_BUDGET = [
 ]
 
 
+# BC-RNN trains for 5,000 steps: after 3,000 its training loss had settled on every seed,
+# but the final weights of one seed in five scored 62% (docs/algorithms/bc-rnn.md); with
+# 5,000 that seed scored 100%.
+BC_RNN_EPOCHS = 100
+
+
 def bc_rnn_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, float]:
     """BC-RNN-GMM (a 128-unit LSTM instead of 400) on Lift PH: trained and untrained success rates."""
-    config = lift_config(dataset, out, "bc_rnn/low_dim/ph", [*BC_BUDGET, "algo.actor.min_std=0.05", "algo.rnn.hidden_size=128"], seed=seed)
+    overrides = [*BC_BUDGET, f"train.num_epochs={BC_RNN_EPOCHS}", "algo.actor.min_std=0.05", "algo.rnn.hidden_size=128"]
+    config = lift_config(dataset, out, "bc_rnn/low_dim/ph", overrides, seed=seed)
     assert config.algo.actor.head == "gmm" and config.algo.actor.num_modes == 5 and config.algo.rnn.seq_len == 10
     return trained_and_untrained(config)
 
