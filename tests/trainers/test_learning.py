@@ -2,8 +2,9 @@
 BCQ and CQL from machine-generated rollouts of mostly failing policies, GAIL + PPO online
 from 30 demonstrations, each against a control that must fail.
 
-Every rollout test scores its final weights with 50 rollouts from fixed initial states
-(`lift_learning.success_rate`), never the best of a few evaluations. The `*_scores` and
+Every offline rollout test scores its final weights with 50 rollouts from fixed initial
+states (`lift_learning.success_rate`), never the best of a few evaluations; the GAIL + PPO
+tests score the final weights' gripper-to-cube distance over 20 full episodes. The `*_scores` and
 `*_gaps` functions take the seed, so `docs/scripts/learning_test_seeds.py` repeats the
 same runs over seeds and float paths off CI (its records: `docs/results/learning_tests.jsonl`).
 """
