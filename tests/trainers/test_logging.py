@@ -39,17 +39,14 @@ def test_run_logger_writes_csv_and_png_and_truncates_on_resume(tmp_path):
     assert [row["epoch"] for row in again.history] == [1, 2, 3]
 
 
-def test_learning_curves_plot_success_and_validation_loss(tmp_path, monkeypatch):
+@pytest.fixture
+def plotted_axes(monkeypatch) -> dict:
+    """`{"axes": ...}` of the last figure saved (filled when a plot is written)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    history = [
-        {"epoch": 1.0, "valid/loss": 3.0, "train/loss": 3.5},
-        {"epoch": 2.0, "valid/loss": 2.0, "train/loss": 2.5, "eval/success_rate": 0.3},
-        {"epoch": 3.0, "valid/loss": 2.5, "train/loss": 1.5, "eval/success_rate": 0.7},
-    ]
     captured = {}
     original = plt.Figure.savefig
 
@@ -58,35 +55,31 @@ def test_learning_curves_plot_success_and_validation_loss(tmp_path, monkeypatch)
         return original(fig, *args, **kwargs)
 
     monkeypatch.setattr(plt.Figure, "savefig", capture)
+    return captured
+
+
+def test_learning_curves_plot_success_and_validation_loss(tmp_path, plotted_axes):
+    history = [
+        {"epoch": 1.0, "valid/loss": 3.0, "train/loss": 3.5},
+        {"epoch": 2.0, "valid/loss": 2.0, "train/loss": 2.5, "eval/success_rate": 0.3},
+        {"epoch": 3.0, "valid/loss": 2.5, "train/loss": 1.5, "eval/success_rate": 0.7},
+    ]
     plot_learning_curves(history, tmp_path / "c.png")
-    success_ax, loss_ax = captured["axes"]
+    success_ax, loss_ax = plotted_axes["axes"]
     (success_line,) = success_ax.lines
     assert list(success_line.get_xdata()) == [2.0, 3.0] and list(success_line.get_ydata()) == [0.3, 0.7]
     labels = {line.get_label(): list(line.get_ydata()) for line in loss_ax.lines}
     assert labels == {"validation": [3.0, 2.0, 2.5], "training": [3.5, 2.5, 1.5]}
 
 
-def test_online_learning_curves_plot_success_return_and_stage_against_env_frames(tmp_path, monkeypatch):
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
+def test_online_learning_curves_plot_success_return_and_stage_against_env_frames(tmp_path, plotted_axes):
     history = [
         {"epoch": 1.0, "frames": 400.0, "train/loss": 3.0, "episode/task_return": 0.5},
         {"epoch": 2.0, "frames": 800.0, "episode/task_return": 1.5, "eval/success_rate": 0.1, "eval/return": 0.2, "eval/stage": 0.4},
         {"epoch": 3.0, "frames": 1200.0, "eval/success_rate": 0.3, "eval/return": 0.6, "eval/stage": 1.1},
     ]
-    captured = {}
-    original = plt.Figure.savefig
-
-    def capture(fig, *args, **kwargs):
-        captured["axes"] = fig.axes
-        return original(fig, *args, **kwargs)
-
-    monkeypatch.setattr(plt.Figure, "savefig", capture)
     plot_learning_curves(history, tmp_path / "c.png")
-    success_ax, return_ax = captured["axes"]
+    success_ax, return_ax = plotted_axes["axes"]
     (success_line,) = success_ax.lines
     assert list(success_line.get_xdata()) == [800.0, 1200.0] and list(success_line.get_ydata()) == [0.1, 0.3]
     curves = {line.get_label(): (list(line.get_xdata()), list(line.get_ydata())) for line in return_ax.lines}
