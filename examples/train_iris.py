@@ -3,7 +3,7 @@
 IRIS (robomimic App. C.4) plans a subgoal every 10 steps with a cVAE, keeps the best of
 100 proposals under a BCQ value, and reaches it with a goal-conditioned LSTM policy.
 
-    python examples/train_iris.py                    # about 5 minutes on 2 CPU cores
+    python examples/train_iris.py                    # about 7 minutes on 2 CPU cores
     python examples/train_iris.py --epochs 2000 --steps-per-epoch 100 --eval-every 50 --rollouts 50
     python examples/train_iris.py --dataset PATH --env PickPlaceCan --preset ph
     python examples/train_iris.py --logger tensorboard  # or wandb (WANDB_MODE=offline: no account)
@@ -17,7 +17,11 @@ folder holds the checkpoints, the logs (CSV files, or the backend chosen with
 `--logger`), the learning curves and, when MuJoCo can render offscreen, a video of the
 first rollout of every evaluation; the trainer's report names the best-success one.
 
-The default budget is 1,500 gradient steps (the paper's protocol is 200,000). The run
+The default budget is 1,500 gradient steps (the paper's protocol is 200,000): it shows the
+pieces at work, not the paper's result. On a fresh clone with an empty cache (2 cores,
+AVX-512, idle) it took 6 min 46 s including the dataset and ended at 40% success (best
+checkpoint = last, epoch 15; `docs/results/main_job/`), where the robomimic paper's IRIS
+reaches 100% on Lift MH after 200,000 steps (the second command above is a longer run). The run
 folder's `run.json` records its command, config, dataset recipe, commit and scores.
 """
 
