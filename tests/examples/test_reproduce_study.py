@@ -13,6 +13,7 @@ import pytest
 
 from manipagents.envs.collect import recipe_version
 from manipagents.trainers import load_checkpoint
+from manipagents.trainers.provenance import portable_record
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "reproduce_study.py"
 
@@ -90,19 +91,23 @@ def test_study_trains_the_grid_and_tabulates_it(tmp_path):
         "--horizon", "5", "--jobs", "2", "--out", str(out), "--runs", str(tmp_path / "runs"), "train.batch_size=4",
         "bc:algo.lr=0.0123",
     ]
-    result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
+    result = subprocess.run(command, check=False, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
 
+    # records name the working folder `.` (portable_record), here tmp_path
     grid = [(a, d, s) for d in ("lift_ph", "lift_mg") for a in ("bc", "bc_rnn") for s in (0, 1)]
     assert sorted(p.name for p in out.glob("*.json")) == sorted(f"{a}-{d}-s{s}.json" for a, d, s in grid)
     runs = [json.loads((out / f"{a}-{d}-s{s}.json").read_text()) for a, d, s in grid]
     for run in runs:
-        assert list(run["run"]["scores"]["evaluations"]) == ["1"] and run["study_command"][1:] == command[1:]
-        assert run["run"] == json.loads((Path(run["run_dir"]) / "run.json").read_text())  # the run's own record
+        assert list(run["run"]["scores"]["evaluations"]) == ["1"]
+        assert run["study_command"][1:] == portable_record(command, tmp_path)[1:]
+        assert run["run_dir"].startswith("./runs/")
+        run_dir = tmp_path / run["run_dir"]
+        assert run["run"] == portable_record(json.loads((run_dir / "run.json").read_text()), tmp_path)  # the run's own record
         assert run["run"]["dataset"]["profile"] == run["dataset"].split("_")[1]
         assert run["run"]["dataset"]["recipe_version"] == recipe_version(run["dataset"].split("_")[1])
-        config = load_checkpoint(Path(run["run_dir"]) / "checkpoints" / "last.pt")["config"]
-        assert run["run"]["config"] == config
+        config = load_checkpoint(run_dir / "checkpoints" / "last.pt")["config"]
+        assert run["run"]["config"] == portable_record(config, tmp_path)
         assert Path(run["run_dir"]).parent.name == f"{run['algorithm']}-{run['dataset']}-s{run['seed']}"
         assert (config["algorithm"], config["seed"]) == (run["algorithm"], run["seed"])
         assert Path(config["dataset"]).name == f"Lift-{run['dataset'].split('_')[1]}-low_dim-4ep-seed0"
