@@ -71,7 +71,7 @@ class Head(Enum):
 
 AWKWARD = {
     "dims": (300, 400),
-    "dataset": Path("/data/lift"),
+    "dataset": Path("datasets/lift"),
     "none": None,
     "heads": [Head.GMM, None],
     "nested": {"empty": {}, "flag": np.bool_(True), "lr": torch.tensor(0.25), "count": np.int64(3)},
@@ -82,7 +82,7 @@ AWKWARD = {
 def test_plain_hparams_converts_every_kind_of_value_to_json_data():
     assert plain_hparams(AWKWARD) == {
         "dims": [300, 400],
-        "dataset": "/data/lift",
+        "dataset": "datasets/lift",
         "none": None,
         "heads": ["gmm", None],
         "nested": {"empty": {}, "flag": True, "lr": 0.25, "count": 3},
@@ -99,7 +99,7 @@ def test_an_unloggable_value_names_its_key():
 def test_each_backend_gets_its_own_form():
     assert tensorboard_hparams(AWKWARD) == {
         "dims": "[300, 400]",
-        "dataset": "/data/lift",
+        "dataset": "datasets/lift",
         "none": "null",
         "heads": '["gmm", null]',
         "nested.empty": "{}",
