@@ -42,15 +42,6 @@ def demos(tmp_path_factory):
     return load_lerobot(cached_demonstrations("Lift", "ph", 4, seed=0))
 
 
-@pytest.fixture(scope="module")
-def ray_instance():
-    """A Ray instance of this machine only (2 CPUs, no dashboard, 127.0.0.1), shut down after the module."""
-    ray = pytest.importorskip("ray", reason="the Ray backend needs the distributed extra")
-    ray.init(num_cpus=2, include_dashboard=False, address="local", _node_ip_address="127.0.0.1", log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
 def _config(backend: str, *overrides: str):
     workers = 1 if backend == "local" else 2
     return apply_overrides(

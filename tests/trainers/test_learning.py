@@ -281,18 +281,9 @@ def test_the_hybrid_reward_draws_the_gripper_to_the_cube_where_rl_only_drifts_aw
     assert full <= 0.6 * rl_only, lift_gail_ppo
 
 
-@pytest.fixture
-def local_ray():
-    """A Ray instance of this machine only (loopback, 2 CPUs, no dashboard), shut down after the test."""
-    ray = pytest.importorskip("ray", reason="the Ray backend needs the distributed extra")
-    ray.init(num_cpus=2, include_dashboard=False, address="local", _node_ip_address="127.0.0.1", log_to_driver=False)
-    yield ray
-    ray.shutdown()
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
-def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_gail_ppo, lift_ph_30, local_ray, tmp_path):
+def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_gail_ppo, lift_ph_30, ray_instance, tmp_path):
     # the same 16 envs, stepped by two Ray workers of 8 instead of one local collector
     two = gail_ppo_run(lift_ph_30, tmp_path, 0, 0.5, "collector.backend=ray", "collector.num_workers=2")
     assert two["distance"] <= 0.6 * lift_gail_ppo["rl_only"]["distance"], (two, lift_gail_ppo)
