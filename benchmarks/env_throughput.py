@@ -16,11 +16,14 @@ Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasp
 one 84x84 camera with ``--robosuite-camera``). Ratios are printed against robosuite and
 dm_control.
 
-The TorchRL section times ``env.rollout(n, policy)`` (the path of online training; the
-policy replays pre-drawn random actions, as the gymnasium loop does) for ``make_env``
+The TorchRL section times ``env.rollout(n, policy)`` (the policy replays pre-drawn random
+actions, as the gymnasium loop does) and a ``Collector`` batch (the path of online training,
+uniform random actions) for ``make_env``
 with 1 and 8 envs and the batched ``ManipulationTorchEnv(num_envs=N)`` under the same
-``StepCounter`` + ``InitTracker`` wrapping, against our gymnasium API (one env in a plain
-loop; ``gymnasium.vector.SyncVectorEnv`` of 8 for reference). The "floor" rows run the
+``StepCounter`` + ``InitTracker`` wrapping, against our gymnasium API: one env in a plain
+loop, and ``gymnasium.vector.SyncVectorEnv`` of as many envs as each TorchRL row steps (the
+"matched" ratio: the same physics work, so only the API differs; stepping N MuJoCo models
+in turn is itself slower per step than one, through either API). The "floor" rows run the
 same envs with tasks that return a cached step instead of stepping MuJoCo: the cost of
 TorchRL's per-step work plus our wrapper, which bounds the ratio at
 ``t_gym / (t_gym + t_floor)``. Rows run in alternating rounds; wall-clock and
@@ -160,6 +163,22 @@ def _torchrl_runner(env, steps: int):
     return run, batch_steps * num_envs
 
 
+def _collector_runner(env, steps: int):
+    """A timed batch of ``steps`` env frames from a TorchRL ``Collector`` (preallocated buffers, as the
+    online trainer collects) whose policy draws uniform random actions."""
+    from torchrl.collectors import Collector
+    from torchrl.envs.utils import RandomPolicy
+
+    num_envs = int(np.prod(env.batch_size)) if env.batch_size else 1
+    frames = steps // num_envs * num_envs
+    env.set_seed(0)
+    collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=-1,
+                          use_buffers=True, split_trajs=False)
+    batches = iter(collector)
+    next(batches)  # warm-up: the first reset and the buffers
+    return lambda: next(batches), frames
+
+
 def _physics_free(env):
     """``env`` whose tasks return their first step's output instead of stepping MuJoCo."""
     for task in env.tasks:
@@ -183,16 +202,24 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
     def wrapped(base):
         return TransformedEnv(base, Compose(StepCounter(max_steps=horizon), InitTracker()))
 
-    rows = {
-        "gymnasium, 1 env": _gym_runner(1, steps),
-        "gymnasium SyncVectorEnv, 8 envs": _gym_runner(8, steps),
-        "TorchRL make_env, 1 env": _torchrl_runner(make_env("Lift", seed=0, horizon=horizon, **task), steps),
-    }
+    def gym_vector(n: int) -> str:
+        return f"gymnasium SyncVectorEnv, {n} envs"
+
+    rows = {"gymnasium, 1 env": _gym_runner(1, steps)}
+    for n in sorted({8, *batch_sizes}):
+        rows[gym_vector(n)] = _gym_runner(n, steps)
+    rows["TorchRL make_env, 1 env"] = _torchrl_runner(make_env("Lift", seed=0, horizon=horizon, **task), steps)
+    matched = {"TorchRL make_env, 1 env": "gymnasium, 1 env"}  # the gymnasium row stepping as many envs
     eight = make_env("Lift", num_envs=8, seed=0, horizon=horizon, **task)
-    rows[f"TorchRL make_env, 8 envs ({type(eight.base_env).__name__})"] = _torchrl_runner(eight, steps)
+    name = f"TorchRL make_env, 8 envs ({type(eight.base_env).__name__})"
+    rows[name], matched[name] = _torchrl_runner(eight, steps), gym_vector(8)
     for n in batch_sizes:
         env = wrapped(ManipulationTorchEnv("Lift", num_envs=n, **task))
-        rows[f"TorchRL ManipulationTorchEnv(num_envs={n})"] = _torchrl_runner(env, steps)
+        name = f"TorchRL ManipulationTorchEnv(num_envs={n})"
+        rows[name], matched[name] = _torchrl_runner(env, steps), gym_vector(n)
+        env = wrapped(ManipulationTorchEnv("Lift", num_envs=n, **task))
+        name = f"TorchRL Collector, ManipulationTorchEnv(num_envs={n})"
+        rows[name], matched[name] = _collector_runner(env, steps), gym_vector(n)
     floors = {}
     for n in [None, *batch_sizes]:
         floors[n or 1] = f"floor: same, physics-free, {n or 1} env{'s' if n else ''}"
@@ -209,11 +236,16 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
     }
     anchor = results["gymnasium, 1 env"]
     print(f"\n{'TorchRL path vs gymnasium (Lift low-dim)':52s} {'steps/s':>9s} {'ratio':>6s} "
-          f"{'CPU steps/s':>12s} {'ratio':>6s}")
+          f"{'CPU steps/s':>12s} {'ratio':>6s} {'matched':>8s}")
     for name, r in results.items():
         r["ratio_wall"], r["ratio_cpu"] = r["wall"] / anchor["wall"], r["cpu"] / anchor["cpu"]
-        print(f"{name:52s} {r['wall']:9.1f} {r['ratio_wall']:6.2f} {r['cpu']:12.1f} {r['ratio_cpu']:6.2f}")
-    print("ratios: steps/s over the gymnasium loop of one env")
+        line = f"{name:52s} {r['wall']:9.1f} {r['ratio_wall']:6.2f} {r['cpu']:12.1f} {r['ratio_cpu']:6.2f}"
+        if name in matched:
+            r["ratio_matched_cpu"] = r["cpu"] / results[matched[name]]["cpu"]
+            line += f" {r['ratio_matched_cpu']:8.2f}"
+        print(line)
+    print("ratios: steps/s over the gymnasium loop of one env; matched: CPU steps/s over the gymnasium row "
+          "stepping as many envs (1 env, or SyncVectorEnv of N)")
     gym_time = 1.0 / anchor["cpu"]
     for n, name in floors.items():
         floor_time = 1.0 / results[name]["cpu"]

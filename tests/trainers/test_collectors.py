@@ -16,6 +16,7 @@ from torch.nn.functional import softplus
 
 from manipagents.data import load_lerobot
 from manipagents.envs.collect import cached_demonstrations
+from manipagents.envs.registry import TASKS
 from manipagents.envs.torchrl_env import ManipulationTorchEnv
 from manipagents.trainers import ConfigError, apply_overrides, get_preset
 from manipagents.trainers.collectors import (
@@ -138,6 +139,17 @@ def test_the_hybrid_reward_comes_from_the_learners_current_discriminator(run):
         torch.testing.assert_close(nxt["reward"], 0.5 * nxt["reward_gail"] + 0.5 * nxt["reward_task"])
     # the control: the discriminator changed between batches, and so did the reward it gives the same frames
     assert not torch.allclose(learner_rewards[0], learner_rewards[1])
+
+
+def test_every_batchs_task_reward_is_the_staged_reward_of_its_own_frames(run):
+    config, _, _, batches, _ = run
+    assert config.algo.reward == "staged"
+    values = torch.tensor(TASKS["Lift"]().stages.values)
+    for batch in batches:  # the collectors reuse their output buffers: no batch may see an earlier one's terms
+        nxt = batch["next"]
+        torch.testing.assert_close(nxt["reward_task"], values[nxt["stage"]])
+    stages = torch.cat([b["next", "stage"].flatten() for b in batches])
+    assert stages.unique().numel() > 1  # the control: the frames reach more than one stage, so the rewards differ
 
 
 # --------------------------------------------------------------------------- dead workers

@@ -119,8 +119,9 @@ class GatherWorkers:
         self.postproc = postproc
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        if batch.ndim == 3:
-            batch = batch.reshape(-1, batch.shape[-1])
+        # a new structure over the same tensors: a collector's reused output buffer never
+        # receives the keys `postproc` writes (a previous batch's ("next", "reward_task"))
+        batch = batch.reshape(-1, batch.shape[-1]) if batch.ndim == 3 else batch.copy()
         return batch if self.postproc is None else self.postproc(batch)
 
 
@@ -168,11 +169,10 @@ def make_collector(
     common = {"frames_per_batch": frames, "total_frames": total_frames, "postproc": gather, "split_trajs": False}
     backend = config.collector.backend
     if backend == "local":
-        # a new TensorDict per batch: a reused output buffer would carry the previous batch's
-        # ("next", "reward_task") into the next one, which HybridReward would take for the task reward
-        collector = Collector(factories[0], policy, use_buffers=False, track_policy_version=True, **common)
+        # steps are written into a preallocated batch (cloned for every batch it yields)
+        collector = Collector(factories[0], policy, use_buffers=True, track_policy_version=True, **common)
     elif backend == "multiprocess":
-        collector = MultiSyncCollector(factories, policy, use_buffers=False, track_policy_version=True, **common)
+        collector = MultiSyncCollector(factories, policy, use_buffers=True, track_policy_version=True, **common)
     else:
         collector = _ray_collector(config.collector, factories, policy, common)
     collector.update_policy_weights_()
