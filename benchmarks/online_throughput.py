@@ -3,7 +3,9 @@
 Rows: the GAIL + PPO training loop (`train_online`, the `gail_ppo/low_dim/lift` preset:
 8 envs x K = 25 steps per batch, 10 PPO, 5 discriminator updates per batch, no evaluation)
 with `collector.backend` local (1 worker), multiprocess and ray (1 and 2 workers each,
-the 8 envs split between them). For each: collected env frames/s of the whole loop
+the 8 envs split between them; with `--envs-per-worker N` every worker steps N envs
+instead, so a 2-worker batch holds twice the frames: weak scaling, as adding workers adds
+envs in Zhu et al.). For each: collected env frames/s of the whole loop
 (collection + updates), frames/s of collection alone, and the share of wall time in
 collection and in the updates, from the trainer's own `time/collect_s` / `time/update_s`
 (the first batch, which warms the workers up, is left out; starting the workers is not
@@ -16,6 +18,7 @@ its frames/s. Every process uses one torch thread.
 
     python benchmarks/online_throughput.py                     # ~3 minutes on 2 cores
     python benchmarks/online_throughput.py --batches 20 --out benchmarks/results/online_throughput-DATE.txt
+    python benchmarks/online_throughput.py --batches 20 --envs-per-worker 16
 """
 
 from __future__ import annotations
@@ -41,27 +44,36 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--batches", type=int, default=8, help="collected batches per row (the first is not timed)")
     parser.add_argument("--episodes", type=int, default=10, help="generated demonstrations")
     parser.add_argument("--backends", nargs="+", default=["local", "multiprocess", "ray"])
+    parser.add_argument("--envs-per-worker", type=int, metavar="N",
+                        help="weak scaling: every worker steps N envs (a batch holds workers x N); "
+                             "default: the preset's envs split between the workers")
     parser.add_argument("--out", type=Path, help="also write the output to this file")
     return parser.parse_args()
 
 
-def base_config(dataset: Path, out: Path, batches: int):
+def base_config(dataset: Path, out: Path, batches: int, envs_per_worker: int | None):
     from manipagents.trainers import apply_overrides, get_preset
 
-    config = apply_overrides(get_preset("gail_ppo/low_dim/lift"), [f"dataset={dataset}", f"output_dir={out}", "env=Lift"])
+    envs = [] if envs_per_worker is None else [f"algo.num_envs={envs_per_worker}"]
+    config = apply_overrides(get_preset("gail_ppo/low_dim/lift"),
+                             [f"dataset={dataset}", f"output_dir={out}", "env=Lift", *envs])
     return apply_overrides(config, [
         f"algo.total_frames={batches * config.algo.frames_per_batch}", "eval.every_epochs=0",
         "logging.progress=false", "logging.plot=false", "train.num_threads=1",
     ])
 
 
-def training_loop(config, source, backend: str, workers: int) -> dict[str, float]:
-    """Frames/s and time shares of `train_online` on `backend` with `workers` workers."""
+def training_loop(config, source, backend: str, workers: int, envs_per_worker: int | None) -> dict[str, float]:
+    """Frames/s and time shares of `train_online` on `backend` with `workers` workers (each with
+    `envs_per_worker` envs, or the preset's envs split between them)."""
     from manipagents.trainers import apply_overrides
     from manipagents.trainers.online import train_online
 
+    batches = config.algo.total_frames // config.algo.frames_per_batch
+    envs = [] if envs_per_worker is None else [f"algo.num_envs={workers * envs_per_worker}"]
     config = apply_overrides(config, [f"collector.backend={backend}", f"collector.num_workers={workers}",
-                                      f"name={backend}-{workers}"])
+                                      f"name={backend}-{workers}", *envs])
+    config = apply_overrides(config, [f"algo.total_frames={batches * config.algo.frames_per_batch}"])
     history = train_online(config, source=source).history[1:]
     collect = sum(row["time/collect_s"] for row in history)
     update = sum(row["time/update_s"] for row in history)
@@ -134,12 +146,15 @@ def main() -> None:
     print("\n".join(lines), flush=True)
     source = load_lerobot(cached_demonstrations("Lift", "ph", args.episodes, seed=0))
     with tempfile.TemporaryDirectory() as out:
-        config = base_config(source.root, Path(out), args.batches)
+        config = base_config(source.root, Path(out), args.batches, args.envs_per_worker)
         anchor = gymnasium_loop(config, source, args.batches)
-        results = {(b, w): training_loop(config, source, b, w) for b, w in ROWS if b in args.backends}
+        results = {(b, w): training_loop(config, source, b, w, args.envs_per_worker)
+                   for b, w in ROWS if b in args.backends}
+    layout = ("envs split between the workers" if args.envs_per_worker is None
+              else f"{args.envs_per_worker} envs per worker, the anchor steps {args.envs_per_worker}")
     table = [
         "",
-        f"GAIL + PPO on Lift ({config.algo.num_envs} envs x {config.algo.window} steps per batch, "
+        f"GAIL + PPO on Lift ({config.algo.num_envs} envs x {config.algo.window} steps per batch, {layout}, "
         f"{config.algo.ppo_updates} PPO + {config.algo.discriminator_updates} discriminator updates per batch, "
         f"{args.batches - 1} timed batches)",
         f"{'row':34s} {'frames/s':>9s} {'ratio':>6s} {'collect frames/s':>17s} {'ratio':>6s} {'collect':>8s} {'update':>7s}",
