@@ -102,7 +102,10 @@ class GatherWorkers:
     """Post-processing of a gathered batch: `[W, E, K]` stacked worker batches to `[W E, K]`, then `postproc`.
 
     Runs in the learner's process on every backend, so `postproc` (e.g. `HybridReward`)
-    uses the learner's modules as they are at that batch.
+    uses the learner's modules as they are at that batch. `postproc` gets a new
+    TensorDict structure over the batch's tensors, so the keys it writes never reach a
+    collector's reused output buffer (`use_buffers=True`), where the next batch would
+    find them.
 
     Args:
         postproc: applied to the flattened batch (None: none).
@@ -119,8 +122,6 @@ class GatherWorkers:
         self.postproc = postproc
 
     def __call__(self, batch: TensorDictBase) -> TensorDictBase:
-        # a new structure over the same tensors: a collector's reused output buffer never
-        # receives the keys `postproc` writes (a previous batch's ("next", "reward_task"))
         batch = batch.reshape(-1, batch.shape[-1]) if batch.ndim == 3 else batch.copy()
         return batch if self.postproc is None else self.postproc(batch)
 
