@@ -174,3 +174,28 @@ def test_rank_zero_writes_the_run_and_a_resumed_run_ends_where_the_uninterrupted
 
 if __name__ == "__main__":
     _worker(Path(sys.argv[1]))
+
+
+@pytest.mark.parametrize(
+    "device, cuda, backend, expected",
+    [("cuda", True, "nccl", torch.device("cuda", 1)), (None, True, "nccl", torch.device("cuda", 1)),
+     ("cpu", True, "gloo", torch.device("cpu")), (None, False, "gloo", torch.device("cpu"))],
+)
+def test_a_cuda_rank_joins_by_nccl_on_its_local_gpu_and_a_cpu_rank_by_gloo(monkeypatch, device, cuda, backend, expected):
+    """The process-group choice on a machine this test only simulates (no GPU needed): torchrun's
+    environment for rank 1 of 2, CUDA present or not, the group's creation captured."""
+    from manipagents.trainers import distributed
+
+    joined, devices = [], []
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: cuda)
+    monkeypatch.setattr(torch.cuda, "set_device", devices.append)
+    monkeypatch.setattr(distributed.dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(distributed.dist, "init_process_group", lambda **kwargs: joined.append(kwargs))
+    monkeypatch.setattr(distributed.atexit, "register", lambda function: None)
+    context, train_device = distributed.init_distributed(device)
+    assert [(j["backend"], j["rank"], j["world_size"]) for j in joined] == [(backend, 1, 2)]
+    assert train_device == expected and devices == ([1] if backend == "nccl" else [])
+    assert (context.rank, context.world_size, context.local_rank) == (1, 2, 1)
