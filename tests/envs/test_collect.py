@@ -2,6 +2,10 @@
 
 import argparse
 import json
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pyarrow.parquet as pq
@@ -110,6 +114,38 @@ def test_cached_dataset_is_collected_again_when_its_recipe_changes(tmp_path, mon
     monkeypatch.setitem(collect_module.RECIPE_VERSIONS, "mg", recipe_version("mg") + 1)
     assert cached_demonstrations("Lift", "mg", 2, workers=1) == path and len(calls) == 2  # stale: collected again
     assert _sidecar(path)["meta"]["recipe_version"] == recipe_version("mg")
+
+
+#: a process asking for a 2-episode dataset; it says when it collects, after waiting long enough that
+#: a second process started beside it has checked the cache too
+_ASK_FOR_THE_DATASET = """
+import time
+import manipagents.envs.collect as collect
+original = collect.collect_dataset
+def announced(*args, **kwargs):
+    print("collecting", flush=True)
+    time.sleep(3.0)
+    return original(*args, **kwargs)
+collect.collect_dataset = announced
+print(collect.cached_demonstrations("Lift", "ph", 2, workers=1))
+"""
+
+
+def test_processes_asking_for_the_same_dataset_at_once_collect_it_once(tmp_path):
+    env = {**os.environ, "MANIPAGENTS_CACHE": str(tmp_path), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    processes = [
+        subprocess.Popen([sys.executable, "-c", _ASK_FOR_THE_DATASET], env=env, stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True)
+        for _ in range(2)
+    ]
+    outputs = [p.communicate(timeout=300) for p in processes]
+    assert all(p.returncode == 0 for p in processes), [err[-2000:] for _, err in outputs]
+    lines = [out.split() for out, _ in outputs]
+    assert sum(words.count("collecting") for words in lines) == 1  # the second process waited and reused it
+    (first, second) = (words[-1] for words in lines)
+    assert first == second
+    assert [p.name for p in (tmp_path / "demonstrations").iterdir()] == [Path(first).name]  # the lock lives elsewhere
+    assert _sidecar(Path(first))["meta"]["recipe_version"] == recipe_version("ph")
 
 
 def test_action_dropping_executes_the_last_executed_action_instead_of_a_dropped_command(tmp_path):

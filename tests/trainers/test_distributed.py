@@ -199,3 +199,24 @@ def test_a_cuda_rank_joins_by_nccl_on_its_local_gpu_and_a_cpu_rank_by_gloo(monke
     assert [(j["backend"], j["rank"], j["world_size"]) for j in joined] == [(backend, 1, 2)]
     assert train_device == expected and devices == ([1] if backend == "nccl" else [])
     assert (context.rank, context.world_size, context.local_rank) == (1, 2, 1)
+
+
+@pytest.mark.slow
+def test_an_example_launched_unchanged_by_torchrun_collects_once_and_writes_one_run(tmp_path):
+    """`examples/train_bc_rnn.py` on 2 ranks from an empty cache: the ranks share one collected
+    dataset (one collects, the other waits for it), and rank 0 alone writes and reports the run."""
+    command = [
+        sys.executable, "-m", "torch.distributed.run", "--nnodes=1", f"--nproc-per-node={WORLD}",
+        "--rdzv-backend=c10d", f"--rdzv-endpoint=127.0.0.1:{_free_port()}", "--rdzv-conf=join_timeout=60",
+        "--local-addr=127.0.0.1", "--max-restarts=0", str(REPO / "examples" / "train_bc_rnn.py"),
+        "--epochs", "2", "--steps-per-epoch", "3", "--eval-every", "2", "--rollouts", "1", "--horizon", "15",
+        "--episodes", "6", "--threads", "1", "--out", str(tmp_path / "runs"),
+    ]
+    env = {**os.environ, "GLOO_SOCKET_IFNAME": "lo", "OMP_NUM_THREADS": "1", "MANIPAGENTS_CACHE": str(tmp_path / "cache")}
+    done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert [p.name for p in (tmp_path / "cache" / "demonstrations").iterdir()] == ["Lift-ph-low_dim-6ep-seed0"]
+    assert done.stderr.replace("\r", "\n").count("collect Lift ph: 100%") == 1
+    (run,) = (tmp_path / "runs").glob("*/*")
+    assert (run / "checkpoints" / "last.pt").is_file()
+    assert done.stdout.count("policy selection") == 1

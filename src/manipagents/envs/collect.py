@@ -41,6 +41,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from filelock import FileLock
 
 from manipagents.data.splits import make_splits
 from manipagents.envs.base import ManipulationEnv
@@ -428,16 +429,22 @@ def cached_demonstrations(
     It lives under `<cache dir>/demonstrations/<task>-<profile>-<obs_mode>-<episodes>ep-seed<seed>`
     (plus `-drop<p>` with action dropping; the cache dir of
     [`manipagents.data.cache.resolve_cache_dir`][manipagents.data.cache.resolve_cache_dir]) and later calls reuse it, unless it
-    was written by an older version of the recipe (`RECIPE_VERSIONS`).
+    was written by an older version of the recipe (`RECIPE_VERSIONS`). Processes that ask
+    for the same dataset at once (the ranks of a `torchrun` launch) take turns on a lock
+    file (`<cache dir>/locks/<name>.lock`): the first collects, the others find its dataset.
     """
     from manipagents.data.cache import resolve_cache_dir
 
     name = f"{resolve_task(task)}-{profile}-{obs_mode}-{episodes}ep-seed{seed}"
     name += f"-drop{action_dropping:g}" if action_dropping else ""
-    path = resolve_cache_dir(None) / "demonstrations" / name
-    if _collected_version(path, episodes) != recipe_version(profile):
-        collect_dataset(
-            task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True,
-            action_dropping=action_dropping,
-        )
+    cache = resolve_cache_dir(None)
+    path = cache / "demonstrations" / name
+    (cache / "locks").mkdir(parents=True, exist_ok=True)
+    # one process collects, the others (torchrun ranks, parallel jobs) wait for it and reuse its dataset
+    with FileLock(cache / "locks" / f"{name}.lock"):
+        if _collected_version(path, episodes) != recipe_version(profile):
+            collect_dataset(
+                task, profile, episodes, obs_mode, path, workers=workers, seed=seed, overwrite=True,
+                action_dropping=action_dropping,
+            )
     return path
