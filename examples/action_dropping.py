@@ -41,7 +41,7 @@ import torch
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.envs.transforms import ActionDropping
 from manipagents.trainers import apply_overrides, evaluate, get_preset, load_policy, train
-from manipagents.trainers.provenance import read_run_record
+from manipagents.trainers.provenance import portable_record, read_run_record
 
 LABELS = ("trained on clean data", "fine-tuned on clean data", "fine-tuned with dropping")
 
@@ -110,7 +110,7 @@ def run_seed(seed: int, datasets: tuple[Path, Path, Path], args: argparse.Namesp
         "policies": policies,
     }
     args.results.mkdir(parents=True, exist_ok=True)
-    (args.results / f"s{seed}.json").write_text(json.dumps(record, indent=1) + "\n")
+    (args.results / f"s{seed}.json").write_text(json.dumps(portable_record(record, Path.cwd()), indent=1) + "\n")
     return record
 
 

@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from manipagents.trainers.provenance import portable_record
+
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "action_dropping.py"
 
 
@@ -23,7 +25,7 @@ def test_action_dropping_example_fine_tunes_and_tabulates(tmp_path):
         "--rollouts", "2", "--horizon", "20", "--eval-p", "0,0.5", "--threads", "1", "--out", str(tmp_path / "runs"),
         "--results", str(tmp_path / "results"),
     ]
-    result = subprocess.run(command, check=False, env=env, capture_output=True, text=True, timeout=900)
+    result = subprocess.run(command, check=False, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=900)
     assert result.returncode == 0, result.stderr[-3000:]
     for label in ("trained on clean data", "fine-tuned on clean data", "fine-tuned with dropping"):
         assert re.search(rf"\| {label} \| \d+\.\d ± \d+\.\d \| \d+\.\d ± \d+\.\d \|", result.stdout), result.stdout
@@ -35,11 +37,12 @@ def test_action_dropping_example_fine_tunes_and_tabulates(tmp_path):
 
     record = json.loads((tmp_path / "results" / "s0.json").read_text())
     assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["s0.json"]
-    assert record["command"][1:] == command[1:] and record["evaluation"]["rollouts"] == 2
+    # records name the working folder `.` (portable_record), here tmp_path
+    assert record["command"][1:] == portable_record(command, tmp_path)[1:] and record["evaluation"]["rollouts"] == 2
     for label, policy in record["policies"].items():
         assert list(policy["success"]) == ["0", "0.5"] and all(0.0 <= v <= 1.0 for v in policy["success"].values())
-        run = json.loads((Path(policy["checkpoint"]).parents[1] / "run.json").read_text())
-        assert policy["run"] == run and run["ended"] is not None
+        run = json.loads((tmp_path / Path(policy["checkpoint"]).parents[1] / "run.json").read_text())
+        assert policy["run"] == portable_record(run, tmp_path) and run["ended"] is not None
     assert record["policies"]["fine-tuned with dropping"]["run"]["dataset"]["action_dropping"] == 0.5
     assert record["policies"]["fine-tuned on clean data"]["run"]["dataset"]["seed"] == 1
     # the printed table is the one computed from the record file alone
