@@ -152,6 +152,17 @@ def test_every_batchs_task_reward_is_the_staged_reward_of_its_own_frames(run):
     assert stages.unique().numel() > 1  # the control: the frames reach more than one stage, so the rewards differ
 
 
+def test_building_a_collector_leaves_the_runs_random_stream_where_it_was(demos):
+    # TorchRL runs the policy once to size its buffers, sampling from torch's global generator;
+    # the actions of the run must not depend on that
+    config = _config("local")
+    parts = _parts(config, demos)
+    state = torch.get_rng_state()
+    collector = _collector(config, parts, make_curriculum(config, demos), 1)
+    collector.shutdown()
+    assert torch.equal(torch.get_rng_state(), state)
+
+
 # --------------------------------------------------------------------------- dead workers
 
 

@@ -30,6 +30,7 @@ import os
 from collections.abc import Callable, Iterator
 from typing import Any
 
+import torch
 from tensordict import TensorDictBase
 from torchrl._utils import seed_generator
 from torchrl.collectors import Collector, MultiSyncCollector
@@ -169,11 +170,15 @@ def make_collector(
     gather = GatherWorkers(postproc)
     common = {"frames_per_batch": frames, "total_frames": total_frames, "postproc": gather, "split_trajs": False}
     backend = config.collector.backend
-    if backend == "local":
-        # steps are written into a preallocated batch (cloned for every batch it yields)
-        collector = Collector(factories[0], policy, use_buffers=True, track_policy_version=True, **common)
-    elif backend == "multiprocess":
-        collector = MultiSyncCollector(factories, policy, use_buffers=True, track_policy_version=True, **common)
+    if backend in ("local", "multiprocess"):
+        # steps are written into a preallocated batch (cloned for every batch it yields); building it
+        # runs the policy once to find its output keys, which samples from torch's global generator:
+        # forked, so the run's random stream (the actions sampled) does not depend on the buffers
+        with torch.random.fork_rng():
+            if backend == "local":
+                collector = Collector(factories[0], policy, use_buffers=True, track_policy_version=True, **common)
+            else:
+                collector = MultiSyncCollector(factories, policy, use_buffers=True, track_policy_version=True, **common)
     else:
         collector = _ray_collector(config.collector, factories, policy, common)
     collector.update_policy_weights_()
