@@ -146,11 +146,16 @@ def _gym_runner(num_envs: int, steps: int):
     return run, len(actions) * num_envs
 
 
+def _num_envs(env) -> int:
+    """Envs a TorchRL env steps at once (1 for an unbatched env)."""
+    return int(np.prod(env.batch_size)) if env.batch_size else 1
+
+
 def _torchrl_runner(env, steps: int):
     """A timed ``env.rollout`` of ``steps`` env steps whose policy replays pre-drawn random actions."""
     import torch
 
-    num_envs = int(np.prod(env.batch_size)) if env.batch_size else 1
+    num_envs = _num_envs(env)
     batch_steps = steps // num_envs
     actions = torch.rand(batch_steps, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
     env.set_seed(0)
@@ -169,7 +174,7 @@ def _collector_runner(env, steps: int):
     from torchrl.collectors import Collector
     from torchrl.envs.utils import RandomPolicy
 
-    num_envs = int(np.prod(env.batch_size)) if env.batch_size else 1
+    num_envs = _num_envs(env)
     frames = steps // num_envs * num_envs
     env.set_seed(0)
     collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=-1,

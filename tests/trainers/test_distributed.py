@@ -172,9 +172,6 @@ def test_rank_zero_writes_the_run_and_a_resumed_run_ends_where_the_uninterrupted
         _assert_identical(r["resumed"][-1]["params"], r["uninterrupted"][-1]["params"])
 
 
-if __name__ == "__main__":
-    _worker(Path(sys.argv[1]))
-
 
 @pytest.mark.parametrize(
     "device, cuda, backend, expected",
@@ -220,3 +217,7 @@ def test_an_example_launched_unchanged_by_torchrun_collects_once_and_writes_one_
     (run,) = (tmp_path / "runs").glob("*/*")
     assert (run / "checkpoints" / "last.pt").is_file()
     assert done.stdout.count("policy selection") == 1
+
+
+if __name__ == "__main__":
+    _worker(Path(sys.argv[1]))

@@ -170,17 +170,15 @@ def make_collector(
     gather = GatherWorkers(postproc)
     common = {"frames_per_batch": frames, "total_frames": total_frames, "postproc": gather, "split_trajs": False}
     backend = config.collector.backend
-    if backend in ("local", "multiprocess"):
+    if backend == "ray":
+        collector = _ray_collector(config.collector, factories, policy, common)
+    else:
+        kind, envs = (Collector, factories[0]) if backend == "local" else (MultiSyncCollector, factories)
         # steps are written into a preallocated batch (cloned for every batch it yields); building it
         # runs the policy once to find its output keys, which samples from torch's global generator:
         # forked, so the run's random stream (the actions sampled) does not depend on the buffers
         with torch.random.fork_rng():
-            if backend == "local":
-                collector = Collector(factories[0], policy, use_buffers=True, track_policy_version=True, **common)
-            else:
-                collector = MultiSyncCollector(factories, policy, use_buffers=True, track_policy_version=True, **common)
-    else:
-        collector = _ray_collector(config.collector, factories, policy, common)
+            collector = kind(envs, policy, use_buffers=True, track_policy_version=True, **common)
     collector.update_policy_weights_()
     return collector
 
