@@ -6,7 +6,8 @@ protocol (N epochs × M gradient steps, R rollouts every E epochs). As in the pa
 run scores the maximum success rate over its periodic evaluations, and a cell reports the
 mean ± population standard deviation (`statistics.pstdev`) over seeds.
 
-Each run's record goes to `--out/<algorithm>-<dataset>-s<seed>.json`: the study's
+Each run's record goes to `--out/<algorithm>-<dataset>-s<seed>.json` (with `--variant V`:
+`<algorithm>-V-<dataset>-s<seed>.json`, labelled `<algorithm> (V)`): the study's
 command next to the run folder's `run.json` (the run's command, resolved config, dataset
 recipe version, commit, versions, machine and every evaluation; see
 `manipagents.trainers.provenance`), with this machine's folders written as names that hold
@@ -20,6 +21,7 @@ fill the cells without any, marked †. Run folders go to `--runs`.
     python examples/reproduce_study.py --epochs 60 --steps-per-epoch 50 train.batch_size=64  # every run
     python examples/reproduce_study.py --algorithms bc,bcq bc:algo.lr=1e-3  # only the BC runs
     python examples/reproduce_study.py --algorithms bc_rnn --obs-mode image observation.crop_size=null
+    python examples/reproduce_study.py --algorithms bcq --datasets lift_mg --variant rollout_perturbation=false algo.rollout_perturbation=false
     python examples/reproduce_study.py --tabulate docs/results/lift_study --algorithms bc,bc_rnn,cql --datasets lift_ph,lift_mh,lift_mg
 
 Datasets are generated once by the scripted demonstrators (`<task>_<recipe>`, recipes
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import statistics
 import sys
 from concurrent.futures import ProcessPoolExecutor
@@ -50,6 +53,12 @@ ALGORITHM_LABELS = {
 LEGACY_MARK = "†"
 
 
+def algorithm_header(algorithm: str) -> str:
+    """A table column's title: `BCQ`, or `BCQ (<variant>)` for `bcq (<variant>)` without a label of its own."""
+    name, _, variant = algorithm.partition(" (")
+    return ALGORITHM_LABELS.get(algorithm) or (f"{ALGORITHM_LABELS.get(name, name)} ({variant}" if variant else algorithm)
+
+
 def dataset_path(name: str, episodes: int, obs_mode: str = "low_dim") -> Path:
     """Generate (once) and return the dataset `<task>_<recipe>` (with cameras for `image`)."""
     task, recipe = name.split("_")
@@ -66,6 +75,17 @@ def overrides_for(algorithm: str, overrides: list[str]) -> list[str]:
         elif prefix == algorithm:
             selected.append(rest)
     return selected
+
+
+def algorithm_label(job: dict) -> str:
+    """The algorithm as its records name it: `<algorithm>`, or `<algorithm> (<variant>)`."""
+    return f"{job['algorithm']} ({job['variant']})" if job["variant"] else job["algorithm"]
+
+
+def record_stem(job: dict) -> str:
+    """`<algorithm>[-<variant>]-<dataset>-s<seed>`: the run's name and its record's file name."""
+    variant = f"-{re.sub(r'[^A-Za-z0-9_.=-]+', '_', job['variant'])}" if job["variant"] else ""
+    return f"{job['algorithm']}{variant}-{job['dataset']}-s{job['seed']}"
 
 
 def run_one(job: dict) -> dict:
@@ -85,18 +105,19 @@ def run_one(job: dict) -> dict:
             "train.num_threads=1",
             "logging.progress=false",
             f"output_dir={job['runs']}",
-            f"name={job['algorithm']}-{job['dataset']}-s{job['seed']}",
+            f"name={record_stem(job)}",
             *overrides_for(job["algorithm"], job["overrides"]),
         ],
     )
     result = train(config)
     record = {
-        **{k: job[k] for k in ("algorithm", "dataset", "seed")},
+        "algorithm": algorithm_label(job),
+        **{k: job[k] for k in ("dataset", "seed")},
         "study_command": job["command"],
         "run_dir": str(result.run_dir),
         "run": read_run_record(result.run_dir),
     }
-    path = job["out"] / f"{job['algorithm']}-{job['dataset']}-s{job['seed']}.json"
+    path = job["out"] / f"{record_stem(job)}.json"
     path.write_text(json.dumps(portable_record(record, Path.cwd()), indent=1) + "\n")
     return record
 
@@ -148,7 +169,7 @@ def dataset_label(name: str) -> str:
 def table(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
     """Markdown table: datasets × algorithms, mean ± population std (over seeds) of the max
     success rate (%); a cell of scores-only results of an older run is marked †."""
-    header = [ALGORITHM_LABELS.get(a, a) for a in algorithms]
+    header = [algorithm_header(a) for a in algorithms]
     lines = ["| dataset | " + " | ".join(header) + " |", "|---|" + "---|" * len(algorithms)]
     for dataset in datasets:
         cells = []
@@ -166,7 +187,7 @@ def table(records: list[dict], algorithms: list[str], datasets: list[str]) -> st
 
 def per_seed(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
     """Markdown table of each run's max success rate (%), seeds in increasing order."""
-    lines = ["| dataset | " + " | ".join(ALGORITHM_LABELS.get(a, a) for a in algorithms) + " |",
+    lines = ["| dataset | " + " | ".join(algorithm_header(a) for a in algorithms) + " |",
              "|---|" + "---|" * len(algorithms)]
     for dataset in datasets:
         cells = []
@@ -197,6 +218,8 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=100, help="episodes per generated dataset")
     parser.add_argument("--obs-mode", default="low_dim", choices=("low_dim", "image"), help="preset family and data")
     add_budget_arguments(parser, epochs=20, steps_per_epoch=100, eval_every=5, rollouts=20)
+    parser.add_argument("--variant", metavar="NAME",
+                        help="label these runs `<algorithm> (NAME)` (their own record files), e.g. the overrides they differ by")
     parser.add_argument("--jobs", type=int, default=2, help="runs in parallel (one thread each)")
     parser.add_argument("--out", type=Path, default=Path("results"), help="where the run records and the table go")
     parser.add_argument("--runs", type=Path, default=Path("runs/study"), help="where the run folders go")
@@ -215,18 +238,18 @@ def main() -> None:
     paths = {name: dataset_path(name, args.episodes, args.obs_mode) for name in datasets}
     jobs = [
         {"algorithm": a, "dataset": d, "seed": int(s), "path": paths[d], "budget": budget_overrides(args),
-         "out": args.out, "runs": args.runs, "obs_mode": args.obs_mode, "overrides": args.overrides,
+         "variant": args.variant, "out": args.out, "runs": args.runs, "obs_mode": args.obs_mode, "overrides": args.overrides,
          "command": [Path(sys.executable).name, *sys.argv]}
         for d in datasets for a in algorithms for s in args.seeds.split(",")
     ]
     with ProcessPoolExecutor(max_workers=args.jobs) as pool:
         list(pool.map(run_one, jobs))
-    records = load_records([args.out / f"{j['algorithm']}-{j['dataset']}-s{j['seed']}.json" for j in jobs])
+    records = load_records([args.out / f"{record_stem(j)}.json" for j in jobs])
     protocol = (f"{args.obs_mode} observations, N={args.epochs} epochs × M={args.steps_per_epoch} steps, R={args.rollouts} rollouts every "
                 f"E={args.eval_every} epochs, {args.episodes}-episode datasets, seeds {args.seeds}"
                 + (f", overrides: {' '.join(args.overrides)}" if args.overrides else ""))
-    text = tables(records, algorithms, datasets)
-    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}" + ("_image" if args.obs_mode == "image" else "")
+    text = tables(records, list(dict.fromkeys(algorithm_label(j) for j in jobs)), datasets)
+    stem = f"{'-'.join(algorithms)}_{'-'.join(datasets)}" + (f"_{args.variant}" if args.variant else "") + ("_image" if args.obs_mode == "image" else "")
     (args.out / f"{stem}.md").write_text(f"Max success rate (%) over training, mean ± population std over seeds; {protocol}.\n\n{text}\n")
     print(f"\n{protocol}\n{text}")
 

@@ -1,6 +1,6 @@
 """Plot the study's learning curves: success rate against gradient steps, mean over seeds.
 
-    python docs/scripts/plot_study.py docs/results/lift_study docs/results/offline_rl_lift.json --name offline_rl_lift
+    python docs/scripts/plot_study.py docs/results/lift_study --name offline_rl_lift
 
 Reads the run records that `examples/reproduce_study.py` writes (folders of
 `<algorithm>-<dataset>-s<seed>.json`, each with its run's `run.json`), or older JSON

@@ -122,3 +122,16 @@ def test_study_trains_the_grid_and_tabulates_it(tmp_path):
     assert expected in result.stdout
     table_file = (out / "bc-bc_rnn_lift_ph-lift_mg.md").read_text()
     assert f"\n\n{expected}\n\nPer seed:" in table_file and "N=1 epochs × M=2 steps, R=1 rollouts every E=1 epochs" in table_file
+
+
+    # a variant of BC beside its default runs in the same folder: its own records, its own column
+    before = (out / "bc-lift_ph-s0.json").read_text()
+    variant = [*command[:2], "--algorithms", "bc", "--datasets", "lift_ph", "--seeds", "0", *command[8:-1], "--variant", "lr=0.5", "algo.lr=0.5"]
+    result = subprocess.run(variant, check=False, env=env, cwd=tmp_path, capture_output=True, text=True, timeout=900)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert (out / "bc-lift_ph-s0.json").read_text() == before
+    record = json.loads((out / "bc-lr=0.5-lift_ph-s0.json").read_text())
+    assert record["algorithm"] == "bc (lr=0.5)" and record["run"]["config"]["algo"]["lr"] == 0.5
+    assert Path(record["run_dir"]).parent.name == "bc-lr=0.5-lift_ph-s0"
+    both = runpy.run_path(str(EXAMPLE), run_name="reproduce_study")["table"]([*runs, record], ["bc", "bc (lr=0.5)"], ["lift_ph"])
+    assert both.splitlines()[0] == "| dataset | BC | BC (lr=0.5) |" and "(n=1)" in both.splitlines()[2]
