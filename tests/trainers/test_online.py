@@ -80,6 +80,23 @@ def test_a_non_positive_input_scale_floor_is_rejected(value):
         _config(f"algo.input_scale_floor={value}")
 
 
+@pytest.mark.parametrize("name", ["gradient_penalty", "discriminator_entropy", "discriminator_updates"])
+def test_negative_discriminator_settings_are_rejected(name):
+    with pytest.raises(ConfigError, match=rf"algo.{name} must be non-negative, got -1"):
+        _config(f"algo.{name}=-1")
+
+
+def test_discriminator_regularisers_are_terms_of_the_discriminator_optimiser_only(demos):
+    plain = {group.name: group.loss_keys for group in _parts(_config(), demos)[1].optimizers}
+    assert plain["discriminator"] == ("loss_discriminator",)
+    _, parts = _parts(_config("algo.gradient_penalty=10", "algo.discriminator_entropy=0.1"), demos)
+    groups = {group.name: group.loss_keys for group in parts.optimizers}
+    assert groups["discriminator"] == ("loss_discriminator", "loss_gradient_penalty", "loss_entropy")
+    assert groups["policy"] == plain["policy"] == ("loss_objective",)
+    loss = parts.loss.discriminator_loss
+    assert (loss.gradient_penalty_coeff, loss.entropy_coeff) == (10.0, 0.1)
+
+
 def test_the_study_variants_are_plain_overrides():
     full = _config()
     assert (full.algo.lam, full.algo.curriculum, full.algo.value_input) == (0.5, True, "privileged")
@@ -173,6 +190,36 @@ def test_each_phase_moves_only_its_own_networks_and_beta_adapts_once_per_batch(d
     metrics = trainer.discriminator_updates(batch)
     assert moved(before) == {"discriminator"}
     assert 0.0 <= metrics["discriminator/expert_accuracy"] <= 1.0
+
+
+def test_the_discriminator_pauses_while_its_accuracy_reaches_the_cap(demos):
+    config = _config("algo.curriculum=false", "algo.discriminator_updates=4", "algo.discriminator_max_accuracy=0.9")
+    spec, parts = _parts(config, demos)
+    trainer = _trainer(config, parts, spec, demos)
+    (batch,) = _batches(config, parts, demos, 1)
+    params = parts.loss.discriminator_loss.discriminator.parameters
+
+    def moved(before):
+        return any(not torch.equal(a, b) for a, b in zip(before, params()))
+
+    before = [p.detach().clone() for p in params()]
+    metrics = trainer.discriminator_updates(batch)  # untrained: near chance, every update runs
+    assert metrics["discriminator/skipped"] == 0.0 and moved(before)
+    config.algo.discriminator_max_accuracy = None
+    for _ in range(200):  # the untrained policy's frames are easy to tell from the demonstrations
+        metrics = trainer.discriminator_updates(batch)
+    accuracy = (metrics["discriminator/expert_accuracy"] + metrics["discriminator/policy_accuracy"]) / 2
+    assert accuracy >= 0.95 and "discriminator/skipped" not in metrics
+    config.algo.discriminator_max_accuracy = 0.75  # below the accuracy of every batch of the trained D
+    before = [p.detach().clone() for p in params()]
+    metrics = trainer.discriminator_updates(batch)
+    assert metrics["discriminator/skipped"] == 1.0 and not moved(before)
+
+
+@pytest.mark.parametrize("value", ["0.5", "1.01"])
+def test_a_discriminator_accuracy_cap_outside_its_range_is_rejected(value):
+    with pytest.raises(ConfigError, match=rf"algo.discriminator_max_accuracy must lie in \(0.5, 1\] or be none, got {value}"):
+        _config(f"algo.discriminator_max_accuracy={value}")
 
 
 def test_kl_beta_follows_the_distributed_ppo_rule():

@@ -12,7 +12,8 @@ Per collected batch (one "epoch" here: `num_envs` envs stepped for `K` steps, a
    value; with the adaptive KL penalty, `beta` adapts once from the batch's final KL
    (distributed PPO's rule, not TorchRL's per-call rule);
 3. `discriminator_updates` steps of the discriminator against demonstration batches
-   (from [`make_replay_buffer`][manipagents.data.make_replay_buffer]`(..., "step")`);
+   (from [`make_replay_buffer`][manipagents.data.make_replay_buffer]`(..., "step")`),
+   skipped while its accuracy is at least `discriminator_max_accuracy` when that is set;
 4. `auxiliary_updates` steps of the auxiliary object-position head (image policies);
 5. the collector receives the new policy weights.
 
@@ -485,14 +486,20 @@ class OnlineTrainer:
         """`discriminator_updates` steps: demonstration batches (expert) against the collected batch (policy)."""
         if self.algo.lam == 0 or self.algo.discriminator_updates == 0:
             return {}
-        group = self.groups["discriminator"]
-        outputs = []
+        group, cap = self.groups["discriminator"], self.algo.discriminator_max_accuracy
+        outputs, skipped = [], 0
         for _ in range(self.algo.discriminator_updates):
             data = TensorDict(expert=self.demonstrations.sample(), policy=batch, batch_size=[])
             out = self.losses.discriminator_loss(data)
-            _step([group], out)
+            if cap is not None and float(out["expert_accuracy"] + out["policy_accuracy"]) / 2 >= cap:
+                skipped += 1
+            else:
+                _step([group], out)
             outputs.append(out.detach())
-        return _means(outputs, "discriminator")
+        metrics = _means(outputs, "discriminator")
+        if cap is not None:
+            metrics["discriminator/skipped"] = skipped / self.algo.discriminator_updates
+        return metrics
 
     def auxiliary_updates(self, batch: TensorDictBase) -> dict[str, float]:
         """`auxiliary_updates` steps of the auxiliary head (and the visual trunk) on the batch."""

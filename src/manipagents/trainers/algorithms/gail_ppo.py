@@ -115,6 +115,11 @@ class GAILPPOConfig:
             alone work).
         discriminator_dims: the discriminator's MLP (App. A: 100, 64).
         gradient_penalty: weight of the discriminator's gradient penalty (0: none).
+        discriminator_entropy: weight of the discriminator's entropy bonus (0: none), which
+            keeps `D` from saturating on the policy's frames, where `r_gail` would vanish.
+        discriminator_max_accuracy: skip a discriminator update while its accuracy on the
+            batches it is given (the mean of its expert and policy accuracies) is at least
+            this, so that `D` cannot run away from the policy (None: never skip, the paper).
         auxiliary: train the auxiliary object-position head (image policies only).
         auxiliary_target: the feature holding the object positions.
         auxiliary_dims: indices of the predicted coordinates in that feature.
@@ -156,6 +161,8 @@ class GAILPPOConfig:
     discriminator_actions: bool = False
     discriminator_dims: tuple[int, ...] = (100, 64)
     gradient_penalty: float = 0.0
+    discriminator_entropy: float = 0.0
+    discriminator_max_accuracy: float | None = None
     auxiliary: bool = False
     auxiliary_target: str = "observation.object"
     auxiliary_dims: tuple[int, ...] = (0, 1, 2)
@@ -169,13 +176,17 @@ class GAILPPOConfig:
         for name in ("num_envs", "window", "total_frames", "ppo_updates"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"algo.{name} must be at least 1, got {getattr(self, name)}")
-        for name in ("discriminator_updates", "auxiliary_updates"):
-            if getattr(self, name) < 0:
+        for name in ("discriminator_updates", "auxiliary_updates", "gradient_penalty", "discriminator_entropy"):
+            if not getattr(self, name) >= 0:
                 raise ConfigError(f"algo.{name} must be non-negative, got {getattr(self, name)}")
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"algo.episode_length must be at least 1 or none, got {self.episode_length}")
         if not self.input_scale_floor > 0:
             raise ConfigError(f"algo.input_scale_floor must be positive, got {self.input_scale_floor}")
+        if self.discriminator_max_accuracy is not None and not 0.5 < self.discriminator_max_accuracy <= 1.0:
+            raise ConfigError(
+                f"algo.discriminator_max_accuracy must lie in (0.5, 1] or be none, got {self.discriminator_max_accuracy}"
+            )
         if not self.discriminator_keys:
             raise ConfigError("algo.discriminator_keys is empty: name the object features the discriminator reads")
 
@@ -207,7 +218,7 @@ class GAILPPOLosses(LossModule):
     and the KL penalty's `beta`. `forward` takes `TensorDict(policy=windows,
     expert=demonstrations)` and returns every term: `loss_objective` (+ `loss_entropy`,
     policy optimiser), `loss_critic` (value optimiser), `loss_discriminator`
-    (+ `loss_gradient_penalty`, discriminator optimiser) and `loss_aux` (auxiliary
+    (+ `loss_gradient_penalty`, `loss_entropy`, discriminator optimiser) and `loss_aux` (auxiliary
     optimiser); a training loop calls `ppo`, `discriminator_loss` and `auxiliary`
     separately, since each runs its own number of updates per batch.
 
@@ -315,13 +326,14 @@ def build_gail_ppo(config: TrainConfig, spec: DataSpec, source: Any = None) -> A
         auxiliary.set_keys(target=feature_to_key(algo.auxiliary_target))
     losses = GAILPPOLosses(
         ppo,
-        GAILDiscriminatorLoss(discriminator, gradient_penalty_coeff=algo.gradient_penalty),
+        GAILDiscriminatorLoss(discriminator, gradient_penalty_coeff=algo.gradient_penalty, entropy_coeff=algo.discriminator_entropy),
         HybridReward(discriminator, algo.lam, clip=algo.reward_clip),
         auxiliary,
     )
     clip = algo.max_grad_norm
     policy_terms = ("loss_objective", "loss_entropy") if algo.entropy_coeff else ("loss_objective",)
-    disc_terms = ("loss_discriminator", "loss_gradient_penalty") if algo.gradient_penalty else ("loss_discriminator",)
+    disc_terms = ("loss_discriminator",) + ("loss_gradient_penalty",) * bool(algo.gradient_penalty)
+    disc_terms += ("loss_entropy",) * bool(algo.discriminator_entropy)
     optimizers = [
         optimizer_group("policy", policy, algo.policy_lr, policy_terms, max_grad_norm=clip),
         optimizer_group("value", value, algo.value_lr, ("loss_critic",), max_grad_norm=clip),
