@@ -234,7 +234,9 @@ GAIL_PPO_ROLLOUTS = 20
 
 def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict[str, float]:
     """Mean gripper-to-cube distance (m) of the final weights over `rollouts` full-length episodes
-    from Lift's random initial states (mean action), and the share reaching each stage."""
+    from Lift's random initial states (mean action), and the share reaching each stage; for the
+    records also the mean closest approach, the first and last frames' distance and the share
+    of frames within 10 cm."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from manipagents.trainers import load_policy
@@ -250,7 +252,15 @@ def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict
     assert rollout.shape == (rollouts, horizon), "an episode ended early"
     distance = rollout["next", "observation", "object"][..., 7:10].norm(dim=-1)  # Lift: eef - cube
     stage = rollout["next", "stage"].squeeze(-1).amax(-1)
-    return {"distance": float(distance.mean()), "reach": float((stage >= 1).float().mean()), "lift": float((stage >= 2).float().mean())}
+    return {
+        "distance": float(distance.mean()),
+        "closest": float(distance.amin(-1).mean()),
+        "final": float(distance[:, -1].mean()),
+        "start": float(distance[:, 0].mean()),
+        "near": float((distance < 0.1).float().mean()),
+        "reach": float((stage >= 1).float().mean()),
+        "lift": float((stage >= 2).float().mean()),
+    }
 
 
 def gail_ppo_run(dataset: Path, out: Path, seed: int, lam: float, *overrides: str) -> dict[str, float]:
@@ -263,10 +273,11 @@ def gail_ppo_run(dataset: Path, out: Path, seed: int, lam: float, *overrides: st
     return gripper_to_cube(train_online(config).run_dir)
 
 
-def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0) -> dict[str, dict[str, float]]:
-    """The full model (hybrid reward, lam 0.5) and RL only (lam 0) on Lift from 30 demonstrations:
-    the gripper-to-cube distance and stage rates of each one's final weights."""
-    return {name: gail_ppo_run(dataset, out / name, seed, lam) for name, lam in (("full", 0.5), ("rl_only", 0.0))}
+def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0, *overrides: str) -> dict[str, dict[str, float]]:
+    """The full model (hybrid reward, lam 0.5) and RL only (lam 0) on Lift from 30 demonstrations
+    (with `overrides` on top of the test's budget): the gripper-to-cube distance and stage rates
+    of each one's final weights."""
+    return {name: gail_ppo_run(dataset, out / name, seed, lam, *overrides) for name, lam in (("full", 0.5), ("rl_only", 0.0))}
 
 
 @pytest.fixture(scope="module")
@@ -277,7 +288,8 @@ def lift_gail_ppo(lift_ph_30, tmp_path_factory) -> dict[str, dict[str, float]]:
 @pytest.mark.slow
 def test_the_hybrid_reward_draws_the_gripper_to_the_cube_where_rl_only_drifts_away(lift_gail_ppo):
     full, rl_only = lift_gail_ppo["full"]["distance"], lift_gail_ppo["rl_only"]["distance"]
-    # measured over seeds 0-4 (docs/results/learning_tests.jsonl): see docs/algorithms/gail-ppo.md
+    # passes on seeds 0-7 and 11, fails on 8, 9 and 10 (docs/results/gail_ppo_learning_test_seeds.jsonl):
+    # on another machine's random stream it fails about one run in four, see docs/algorithms/gail-ppo.md
     assert full <= 0.6 * rl_only, lift_gail_ppo
 
 
