@@ -30,9 +30,12 @@ STUDY = runpy.run_path(str(Path(__file__).resolve().parents[2] / "examples" / "r
 
 
 def steps_curve(run: dict, steps_per_epoch: int) -> dict[int, float]:
-    """Gradient steps -> success rate of one run (`steps_per_epoch` for records without a config)."""
+    """Gradient steps -> success rate of one run's periodic evaluations, those the study scores
+    (not the end-of-run evaluation of the lowest-validation-loss checkpoint); `steps_per_epoch`
+    for records without a config."""
     per_epoch = run["run"]["config"]["train"]["steps_per_epoch"] if "run" in run else steps_per_epoch
-    return {epoch * per_epoch: rate for epoch, rate in STUDY["curve"](run).items()}
+    every = run["run"]["config"]["eval"]["every_epochs"] if "run" in run else 1
+    return {epoch * per_epoch: rate for epoch, rate in STUDY["curve"](run).items() if epoch % every == 0}
 
 
 def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
