@@ -130,16 +130,24 @@ def curve(record: dict[str, Any]) -> dict[int, float]:
     return {int(epoch): e["success_rate"] for epoch, e in sorted(evaluations.items(), key=lambda item: int(item[0]))}
 
 
+def periodic_curve(record: dict[str, Any]) -> dict[int, float]:
+    """The periodic evaluations of `curve` (every `eval.every_epochs` epochs), without the extra
+    evaluation of the lowest-validation-loss checkpoint at the end (older score lists: all)."""
+    if "run" not in record:
+        return curve(record)
+    every = record["run"]["config"]["eval"]["every_epochs"]
+    return {epoch: rate for epoch, rate in curve(record).items() if epoch % every == 0}
+
+
 def max_success(record: dict[str, Any]) -> float:
-    """The paper's score: the best of the periodic evaluations (every `eval.every_epochs`
-    epochs), not the extra evaluation of the lowest-validation-loss checkpoint at the end."""
+    """The paper's score: the best of the periodic evaluations (`periodic_curve`)."""
     if "run" not in record:
         return record["max_success"]
-    every = record["run"]["config"]["eval"]["every_epochs"]
-    periodic = [rate for epoch, rate in curve(record).items() if epoch % every == 0]
+    periodic = periodic_curve(record)
     if not periodic:
+        every = record["run"]["config"]["eval"]["every_epochs"]
         raise ValueError(f"{record['run_dir']}: no periodic evaluation (every {every} epochs) in its run record")
-    return max(periodic)
+    return max(periodic.values())
 
 
 def load_records(paths: list[Path]) -> list[dict[str, Any]]:

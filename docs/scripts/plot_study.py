@@ -34,8 +34,7 @@ def steps_curve(run: dict, steps_per_epoch: int) -> dict[int, float]:
     (not the end-of-run evaluation of the lowest-validation-loss checkpoint); `steps_per_epoch`
     for records without a config."""
     per_epoch = run["run"]["config"]["train"]["steps_per_epoch"] if "run" in run else steps_per_epoch
-    every = run["run"]["config"]["eval"]["every_epochs"] if "run" in run else 1
-    return {epoch * per_epoch: rate for epoch, rate in STUDY["curve"](run).items() if epoch % every == 0}
+    return {epoch * per_epoch: rate for epoch, rate in STUDY["periodic_curve"](run).items()}
 
 
 def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:

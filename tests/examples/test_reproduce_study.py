@@ -123,7 +123,6 @@ def test_study_trains_the_grid_and_tabulates_it(tmp_path):
     table_file = (out / "bc-bc_rnn_lift_ph-lift_mg.md").read_text()
     assert f"\n\n{expected}\n\nPer seed:" in table_file and "N=1 epochs × M=2 steps, R=1 rollouts every E=1 epochs" in table_file
 
-
     # a variant of BC beside its default runs in the same folder: its own records, its own column
     before = (out / "bc-lift_ph-s0.json").read_text()
     variant = [*command[:2], "--algorithms", "bc", "--datasets", "lift_ph", "--seeds", "0", *command[8:-1], "--variant", "lr=0.5", "algo.lr=0.5"]

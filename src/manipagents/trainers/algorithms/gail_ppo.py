@@ -332,8 +332,7 @@ def build_gail_ppo(config: TrainConfig, spec: DataSpec, source: Any = None) -> A
     )
     clip = algo.max_grad_norm
     policy_terms = ("loss_objective", "loss_entropy") if algo.entropy_coeff else ("loss_objective",)
-    disc_terms = ("loss_discriminator",) + ("loss_gradient_penalty",) * bool(algo.gradient_penalty)
-    disc_terms += ("loss_entropy",) * bool(algo.discriminator_entropy)
+    disc_terms = tuple(key for key in losses.discriminator_loss.out_keys if key.startswith("loss_"))
     optimizers = [
         optimizer_group("policy", policy, algo.policy_lr, policy_terms, max_grad_norm=clip),
         optimizer_group("value", value, algo.value_lr, ("loss_critic",), max_grad_norm=clip),
