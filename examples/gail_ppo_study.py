@@ -20,8 +20,8 @@ versions, machine; see `manipagents.trainers.provenance`) and the run's evaluati
 (success rate, task return and mean highest stage every `--eval-every` collected batches,
 from the task's random initial states), with this machine's folders written as names that
 hold on every machine (`.` for the working folder, `$MANIPAGENTS_CACHE`, `~`). `--tabulate` prints the table of record files or
-folders; `--plot` draws the learning curves (mean over seeds, min-max band) against env
-frames.
+folders; `--plot` draws the learning curves of success rate, task return and stage (mean
+over seeds, min-max band) against env frames.
 
     python examples/gail_ppo_study.py                                  # Lift, 6 variants x 3 seeds
     python examples/gail_ppo_study.py --variants full,rl_only --seeds 0 --frames 32768
@@ -130,30 +130,31 @@ def table(records: list[dict[str, Any]], variants: list[str]) -> str:
 
 
 def plot(records: list[dict[str, Any]], variants: list[str], path: Path) -> Path:
-    """Success rate and mean highest stage against env frames: per variant the mean over seeds
-    and the min-max band."""
+    """Success rate, task return and mean highest stage against env frames: per variant the mean
+    over seeds and the min-max band."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     import numpy as np
 
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    panels = (("eval/success_rate", "success rate"), ("eval/return", "task return"), ("eval/stage", "mean highest stage"))
+    fig, axes = plt.subplots(1, len(panels), figsize=(15, 4))
     for variant in variants:
         runs = [r for r in records if r["variant"] == variant]
         if not runs:
             continue
         length = min(len(r["evaluations"]) for r in runs)
         frames = np.array([e["frames"] for e in runs[0]["evaluations"][:length]])
-        for ax, key in zip(axes, ("eval/success_rate", "eval/stage")):
+        for ax, (key, _) in zip(axes, panels):
             values = np.array([[e[key] for e in r["evaluations"][:length]] for r in runs])
             (line,) = ax.plot(frames, values.mean(0), label=variant)
             ax.fill_between(frames, values.min(0), values.max(0), color=line.get_color(), alpha=0.15)
     task = records[0]["task"]
-    axes[0].set(xlabel="env frames", ylabel="success rate", ylim=(-0.02, 1.02), title=f"{task}: success rate")
-    axes[1].set(xlabel="env frames", ylabel="mean highest stage", title=f"{task}: stage reached")
-    for ax in axes:
+    for ax, (_, label) in zip(axes, panels):
+        ax.set(xlabel="env frames", ylabel=label, title=f"{task}: {label}")
         ax.grid(alpha=0.3)
+    axes[0].set_ylim(-0.02, 1.02)
     axes[0].legend(fontsize=8)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
