@@ -13,8 +13,7 @@ recipe version, commit, versions, machine and every evaluation; see
 `manipagents.trainers.provenance`), with this machine's folders written as names that hold
 on every machine (`.` for the working folder, `$MANIPAGENTS_CACHE`, `~`). The table is computed from those files only and
 written to `--out/<algorithms>_<datasets>.md`; `--tabulate` recomputes it from record
-files or folders. A cell uses its run records; older result lists that hold scores only
-fill the cells without any, marked †. Run folders go to `--runs`.
+files or folders. Run folders go to `--runs`.
 
     python examples/reproduce_study.py --algorithms bc,bc_rnn --datasets lift_ph,lift_mh
     python examples/reproduce_study.py --algorithms bc_rnn,hbc,iris --datasets can_paired --jobs 2
@@ -49,8 +48,9 @@ PRESET_TYPE = {"ph": "ph", "mh": "mh", "mg": "mg", "paired": "ph"}
 ALGORITHM_LABELS = {
     "bc": "BC", "bc_rnn": "BC-RNN", "bcq": "BCQ", "cql": "CQL", "hbc": "HBC", "iris": "IRIS",
     "bcq (rollout_perturbation=false)": "BCQ, actor in the target only",
+    "bc_rnn (no_crop)": "BC-RNN, no random crop", "bc_rnn (no_wrist_camera)": "BC-RNN, no wrist camera",
+    "bc_rnn (flatten)": "BC-RNN, flatten pooling",
 }
-LEGACY_MARK = "†"
 
 
 def algorithm_header(algorithm: str) -> str:
@@ -123,26 +123,20 @@ def run_one(job: dict) -> dict:
 
 
 def curve(record: dict[str, Any]) -> dict[int, float]:
-    """Success rate at every evaluated epoch of a run record (older score lists: their `curve`)."""
-    if "run" not in record:
-        return {int(epoch): rate for epoch, rate in record["curve"].items()}
+    """Success rate at every evaluated epoch of a run record."""
     evaluations = record["run"]["scores"]["evaluations"]
     return {int(epoch): e["success_rate"] for epoch, e in sorted(evaluations.items(), key=lambda item: int(item[0]))}
 
 
 def periodic_curve(record: dict[str, Any]) -> dict[int, float]:
     """The periodic evaluations of `curve` (every `eval.every_epochs` epochs), without the extra
-    evaluation of the lowest-validation-loss checkpoint at the end (older score lists: all)."""
-    if "run" not in record:
-        return curve(record)
+    evaluation of the lowest-validation-loss checkpoint at the end."""
     every = record["run"]["config"]["eval"]["every_epochs"]
     return {epoch: rate for epoch, rate in curve(record).items() if epoch % every == 0}
 
 
 def max_success(record: dict[str, Any]) -> float:
     """The paper's score: the best of the periodic evaluations (`periodic_curve`)."""
-    if "run" not in record:
-        return record["max_success"]
     periodic = periodic_curve(record)
     if not periodic:
         every = record["run"]["config"]["eval"]["every_epochs"]
@@ -151,21 +145,20 @@ def max_success(record: dict[str, Any]) -> float:
 
 
 def load_records(paths: list[Path]) -> list[dict[str, Any]]:
-    """Run records from record files, folders of them, or older JSON lists of scores."""
+    """Run records from record files or folders of them."""
     records = []
     for path in paths:
-        files = sorted(path.glob("*.json")) if path.is_dir() else [path]
-        for file in files:
-            data = json.loads(file.read_text())
-            records.extend(data if isinstance(data, list) else [data])
+        for file in sorted(path.glob("*.json")) if path.is_dir() else [path]:
+            record = json.loads(file.read_text())
+            if not isinstance(record, dict) or "run" not in record:
+                raise ValueError(f"{file} is not a run record of this script: it has no 'run' entry")
+            records.append(record)
     return records
 
 
 def cell_runs(records: list[dict], algorithm: str, dataset: str) -> list[dict]:
-    """The records of one cell: its run records, or, where it has none, older scores-only results."""
-    runs = [r for r in records if r["algorithm"] == algorithm and r["dataset"] == dataset]
-    recorded = [r for r in runs if "run" in r]
-    return recorded or runs
+    """The run records of one cell."""
+    return [r for r in records if r["algorithm"] == algorithm and r["dataset"] == dataset]
 
 
 def dataset_label(name: str) -> str:
@@ -176,7 +169,7 @@ def dataset_label(name: str) -> str:
 
 def table(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
     """Markdown table: datasets × algorithms, mean ± population std (over seeds) of the max
-    success rate (%); a cell of scores-only results of an older run is marked †."""
+    success rate (%)."""
     header = [algorithm_header(a) for a in algorithms]
     lines = ["| dataset | " + " | ".join(header) + " |", "|---|" + "---|" * len(algorithms)]
     for dataset in datasets:
@@ -187,8 +180,7 @@ def table(records: list[dict], algorithms: list[str], datasets: list[str]) -> st
                 cells.append("–")
                 continue
             scores = [100 * max_success(r) for r in runs]
-            mark = LEGACY_MARK if any("run" not in r for r in runs) else ""
-            cells.append(f"{statistics.mean(scores):.1f} ± {statistics.pstdev(scores):.1f} (n={len(scores)}){mark}")
+            cells.append(f"{statistics.mean(scores):.1f} ± {statistics.pstdev(scores):.1f} (n={len(scores)})")
         lines.append(f"| {dataset_label(dataset)} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -207,11 +199,8 @@ def per_seed(records: list[dict], algorithms: list[str], datasets: list[str]) ->
 
 
 def tables(records: list[dict], algorithms: list[str], datasets: list[str]) -> str:
-    """The mean ± std table and the per-seed table, with the legend of †."""
-    text = f"{table(records, algorithms, datasets)}\n\nPer seed:\n\n{per_seed(records, algorithms, datasets)}"
-    if any("run" not in r for a in algorithms for d in datasets for r in cell_runs(records, a, d)):
-        text += f"\n\n{LEGACY_MARK} scores-only results of an older run (no command, config, dataset version or commit recorded)."
-    return text
+    """The mean ± std table and the per-seed table."""
+    return f"{table(records, algorithms, datasets)}\n\nPer seed:\n\n{per_seed(records, algorithms, datasets)}"
 
 
 def _order(records: list[dict], key: str, given: str | None) -> list[str]:

@@ -3,13 +3,11 @@
     python docs/scripts/plot_study.py docs/results/lift_study --name offline_rl_lift
 
 Reads the run records that `examples/reproduce_study.py` writes (folders of
-`<algorithm>-<dataset>-s<seed>.json`, each with its run's `run.json`), or older JSON
-lists of scores (`algorithm`, `dataset`, `seed`, `curve`: epoch -> success rate), with
-the study script's own loader, and draws one panel per dataset, one line per algorithm
+`<algorithm>-<dataset>-s<seed>.json`, each with its run's `run.json`) with the study
+script's own loader, and draws one panel per dataset, one line per algorithm
 (mean over seeds, the band between the lowest and highest seed; bars with the seeds'
 range when every run has one evaluation) into `docs/images/study-<name>.png`. Gradient
-steps come from each record's `train.steps_per_epoch` (`--steps-per-epoch` for the
-older lists).
+steps come from each record's `train.steps_per_epoch`.
 """
 
 from __future__ import annotations
@@ -29,15 +27,14 @@ IMAGES = Path(__file__).resolve().parents[1] / "images"
 STUDY = runpy.run_path(str(Path(__file__).resolve().parents[2] / "examples" / "reproduce_study.py"), run_name="study")
 
 
-def steps_curve(run: dict, steps_per_epoch: int) -> dict[int, float]:
+def steps_curve(run: dict) -> dict[int, float]:
     """Gradient steps -> success rate of one run's periodic evaluations, those the study scores
-    (not the end-of-run evaluation of the lowest-validation-loss checkpoint); `steps_per_epoch`
-    for records without a config."""
-    per_epoch = run["run"]["config"]["train"]["steps_per_epoch"] if "run" in run else steps_per_epoch
+    (not the end-of-run evaluation of the lowest-validation-loss checkpoint)."""
+    per_epoch = run["run"]["config"]["train"]["steps_per_epoch"]
     return {epoch * per_epoch: rate for epoch, rate in STUDY["periodic_curve"](run).items()}
 
 
-def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
+def plot(runs: list[dict], title: str) -> plt.Figure:
     """One panel per dataset, one line per algorithm."""
     datasets = list(dict.fromkeys(run["dataset"] for run in runs))
     algorithms = list(dict.fromkeys(run["algorithm"] for run in runs))
@@ -47,7 +44,7 @@ def plot(runs: list[dict], steps_per_epoch: int, title: str) -> plt.Figure:
         curves: dict[str, list[dict]] = defaultdict(list)
         for run in runs:
             if run["dataset"] == dataset:
-                curves[run["algorithm"]].append(steps_curve(run, steps_per_epoch))
+                curves[run["algorithm"]].append(steps_curve(run))
         single = all(len(seed) == 1 for seeds in curves.values() for seed in seeds)
         for index, (algorithm, seeds) in enumerate(curves.items()):
             steps = sorted(set.intersection(*(set(seed) for seed in seeds)))
@@ -78,10 +75,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("results", type=Path, nargs="+", help="reproduce_study.py record folders or files")
     parser.add_argument("--name", help="image name: docs/images/study-<name>.png (default: the first path's stem)")
-    parser.add_argument("--steps-per-epoch", type=int, default=50, help="M of the older score lists")
     parser.add_argument("--title", default="success rate during training (mean over seeds, min-max band)")
     args = parser.parse_args()
-    figure = plot(STUDY["load_records"](args.results), args.steps_per_epoch, args.title)
+    figure = plot(STUDY["load_records"](args.results), args.title)
     out = IMAGES / f"study-{args.name or args.results[0].stem}.png"
     figure.savefig(out, dpi=110)
     print(f"wrote {out}")

@@ -57,21 +57,20 @@ def test_table_reports_mean_and_population_std_over_seeds(study):
     assert study["per_seed"](records, ["bc", "bc_rnn"], ["lift_mh"]).splitlines()[2] == "| Lift (MH) | – | 10 / 20 / 30 |"
 
 
-def test_tabulate_reads_record_folders_and_marks_scores_only_results(study, tmp_path):
+def test_tabulate_reads_record_folders_and_refuses_files_that_are_not_run_records(study, tmp_path):
     folder = tmp_path / "records"
     folder.mkdir()
-    for record in (_record("bc", "lift_ph", 0, 0.5), _record("bc", "lift_ph", 1, 0.7)):
-        (folder / f"bc-lift_ph-s{record['seed']}.json").write_text(json.dumps(record))
-    older = tmp_path / "older.json"  # scores only; its BC entry is superseded by the run records
-    older.write_text(json.dumps([
-        {"algorithm": "bcq", "dataset": "lift_ph", "seed": 0, "max_success": 0.25, "curve": {"30": 0.25}},
-        {"algorithm": "bc", "dataset": "lift_ph", "seed": 0, "max_success": 1.0, "curve": {"30": 1.0}},
-    ]))
-    result = subprocess.run([sys.executable, str(EXAMPLE), "--tabulate", str(folder), str(older)],
+    for record in (_record("bc", "lift_ph", 0, 0.5), _record("bc", "lift_ph", 1, 0.7), _record("bcq", "lift_ph", 0, 0.25)):
+        (folder / f"{record['algorithm']}-lift_ph-s{record['seed']}.json").write_text(json.dumps(record))
+    result = subprocess.run([sys.executable, str(EXAMPLE), "--tabulate", str(folder)],
                             check=True, capture_output=True, text=True, timeout=120)
     rows = result.stdout.splitlines()
-    assert rows[:3] == ["| dataset | BC | BCQ |", "|---|---|---|", "| Lift (PH) | 60.0 ± 10.0 (n=2) | 25.0 ± 0.0 (n=1)† |"]
-    assert "| Lift (PH) | 50 / 70 | 25 |" in rows and rows[-1].startswith("† scores-only results")
+    assert rows[:3] == ["| dataset | BC | BCQ |", "|---|---|---|", "| Lift (PH) | 60.0 ± 10.0 (n=2) | 25.0 ± 0.0 (n=1) |"]
+    assert "| Lift (PH) | 50 / 70 | 25 |" in rows
+    scores_only = tmp_path / "scores.json"  # a list of scores, with no run record behind it
+    scores_only.write_text(json.dumps([{"algorithm": "bc", "dataset": "lift_ph", "seed": 0, "max_success": 1.0}]))
+    with pytest.raises(ValueError, match="scores.json is not a run record"):
+        study["load_records"]([folder, scores_only])
 
 
 def test_prefixed_overrides_reach_only_their_algorithm(study):
