@@ -6,7 +6,8 @@
 Runs the test's own `<name>_scores` (or `<name>_gaps`) function, on the same scripted
 Lift dataset (collected once into the cache), with one torch thread and oneDNN on or off
 (`torch.backends.mkldnn.enabled`), and appends one JSON line to `--out`: the test, seed,
-float path, its command, the scores, the wall time, the CPU capability and load, and the commit.
+float path, its command, the scores, the wall time, the machine (CPU capability, load), the
+library versions and the commit.
 `--override` changes the GAIL + PPO test's settings (config overrides on top of its
 budget) to probe them.
 """
@@ -42,7 +43,7 @@ def main() -> None:
     torch.backends.mkldnn.enabled = args.mkldnn == "on"
     sys.path.insert(0, str(ROOT))
     from manipagents.envs.collect import cached_demonstrations
-    from manipagents.trainers.provenance import git_state, portable_record
+    from manipagents.trainers.provenance import git_state, library_versions, machine_state, portable_record
     from tests.trainers import test_learning
 
     run = getattr(test_learning, f"{args.name}_scores", None) or getattr(test_learning, f"{args.name}_gaps")
@@ -62,6 +63,8 @@ def main() -> None:
         "seconds": round(time.time() - start, 1),
         "cpu_capability": torch.backends.cpu.get_cpu_capability(),
         "load_average": os.getloadavg(),
+        "machine": machine_state(),
+        "versions": library_versions(),
         "code": git_state(ROOT),
     }
     print(json.dumps(record), flush=True)

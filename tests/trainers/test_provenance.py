@@ -69,7 +69,7 @@ def test_a_run_writes_a_complete_record(tmp_path, scripted_evaluations, monkeypa
         assert record["code"]["commit"] == head.stdout.strip() and isinstance(record["code"]["dirty"], bool)
     else:
         assert record["code"] is None
-    assert {"torch", "torchrl", "tensordict", "manipagents", "python"} <= set(record["versions"])
+    assert {"torch", "torchrl", "tensordict", "mujoco", "numpy", "manipagents", "python"} <= set(record["versions"])
     assert record["machine"]["cpu_capability"] and record["machine"]["torch_threads"] >= 1
     assert len(record["machine"]["load_average"]) == 3
     # an unfinished run says so; a finished one has its end time and every score

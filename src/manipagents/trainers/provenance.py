@@ -55,6 +55,7 @@ __all__ = [
     "read_run_record",
     "git_state",
     "machine_state",
+    "library_versions",
     "portable_record",
 ]
 
@@ -62,7 +63,8 @@ RUN_RECORD = "run.json"
 RECORD_FIELDS = ("command", "config", "dataset", "code", "versions", "machine", "started", "ended", "resumed", "scores")
 GIT_TIMEOUT_S = 5.0
 MAX_CHANGED_PATHS = 100
-_PACKAGES = ("manipagents", "torch", "torchrl", "tensordict")
+# the simulator and numpy decide a run's random stream as much as torch does
+_PACKAGES = ("manipagents", "torch", "torchrl", "tensordict", "mujoco", "numpy", "gymnasium")
 
 
 def _now() -> str:
@@ -111,7 +113,9 @@ def machine_state() -> dict[str, Any]:
     }
 
 
-def _versions() -> dict[str, str | None]:
+def library_versions() -> dict[str, str | None]:
+    """Python's and the installed versions of the packages a run's numbers depend on (`None`: not installed)."""
+
     def version(name: str) -> str | None:
         try:
             return importlib.metadata.version(name)
@@ -161,7 +165,7 @@ def start_run_record(folder: str | Path, config: TrainConfig, source: Any = None
             "config": config_to_dict(config),
             "dataset": _dataset(config, source),
             "code": git_state(),
-            "versions": _versions(),
+            "versions": library_versions(),
             "machine": machine_state(),
             "started": _now(),
             "ended": None,
