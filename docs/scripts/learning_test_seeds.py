@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 import time
 from pathlib import Path
@@ -61,9 +60,7 @@ def main() -> None:
         **({"overrides": args.override} if args.override else {}),
         "scores": scores,
         "seconds": round(time.time() - start, 1),
-        "cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "load_average": os.getloadavg(),
-        "machine": machine_state(),
+        "machine": machine_state(),  # CPU capability, load, threads
         "versions": library_versions(),
         "code": git_state(ROOT),
     }
