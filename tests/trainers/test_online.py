@@ -74,10 +74,11 @@ def test_lam_outside_the_unit_interval_is_rejected(value):
         _config(f"algo.lam={value}")
 
 
+@pytest.mark.parametrize("name", ["input_scale_floor", "discriminator_scale_floor"])
 @pytest.mark.parametrize("value", ["0", "-0.1"])
-def test_a_non_positive_input_scale_floor_is_rejected(value):
-    with pytest.raises(ConfigError, match=rf"algo.input_scale_floor must be positive, got {value}"):
-        _config(f"algo.input_scale_floor={value}")
+def test_a_non_positive_input_scale_floor_is_rejected(name, value):
+    with pytest.raises(ConfigError, match=rf"algo.{name} must be positive, got {value}"):
+        _config(f"algo.{name}={value}")
 
 
 @pytest.mark.parametrize("name", ["gradient_penalty", "discriminator_entropy", "discriminator_updates"])
@@ -313,6 +314,16 @@ def test_the_policy_and_the_value_see_inputs_standardised_by_the_demonstrations(
     raw = _first_layer_inputs(raw_value, states.clone())
     value_in = _first_layer_inputs(parts.loss.ppo.critic_network, states)
     assert torch.allclose(value_in, _standardised_by_hand(raw, 0.05), atol=1e-3)
+
+
+def test_the_discriminator_sees_inputs_standardised_with_its_own_floor(demos):
+    config = _config(f"dataset={demos.root}", "algo.discriminator_scale_floor=0.05", "algo.input_scale_floor=0.3")
+    spec, parts = _parts(config, demos)
+    discriminator = parts.loss.discriminator_loss.discriminator
+    standardize_networks(config, parts, spec, demos)
+    raw = demos.as_tensordict().get(("observation", "object")).float()
+    assert torch.allclose(discriminator.feature_scale, raw.std(0).clamp_min(0.05))
+    assert (raw.std(0) < 0.05).any() and (raw.std(0) > 0.05).any()  # the floor binds on some features only
 
 
 def test_a_reloaded_policy_acts_as_the_trained_one(demos, tmp_path):

@@ -205,7 +205,7 @@ def standardize_networks(config: TrainConfig, parts: AlgorithmParts, spec: DataS
 
     Each network maps its (low-dim) inputs to `(x - mu) / sigma` with the per-feature
     mean and floored std of the demonstration steps (the discriminator's std floored at
-    0.01, the policy's and the value's at `algo.input_scale_floor`; buffers saved with
+    `algo.discriminator_scale_floor`, the policy's and the value's at `algo.input_scale_floor`; buffers saved with
     the weights, so a reloaded policy sees the same inputs). The privileged state of the value is
     `qpos, qvel`, read from the stored simulator `state` (time, qpos, qvel, ...).
 
@@ -216,7 +216,7 @@ def standardize_networks(config: TrainConfig, parts: AlgorithmParts, spec: DataS
 
     demos = source.as_tensordict()
     discriminator = parts.loss.discriminator_loss.discriminator
-    discriminator.standardize(demos.select(*discriminator.in_keys))
+    discriminator.standardize(demos.select(*discriminator.in_keys), min_scale=config.algo.discriminator_scale_floor)
     floor = config.algo.input_scale_floor
     standardize_inputs(parts.policy, demos, min_scale=floor)
     value_samples = demos

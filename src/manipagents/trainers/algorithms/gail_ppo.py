@@ -108,6 +108,7 @@ class GAILPPOConfig:
             with a 1 cm floor its inputs reach 20-50 and saturate the tanh layers
             (measured: the arm drifts away from the cube and never reaches it in 50,000
             frames); 0.1 keeps them within a few units.
+        discriminator_scale_floor: the same floor for the discriminator's inputs (0.01).
         discriminator_keys: the feature names the discriminator reads: the object-centric
             mask (App. C: the task's object features, arm keys left out); add `ARM_KEYS`
             for the unmasked ablation.
@@ -157,6 +158,7 @@ class GAILPPOConfig:
     value_input: Literal["privileged", "observation"] = "privileged"
     value_dims: tuple[int, ...] = (64, 64)
     input_scale_floor: float = 0.1
+    discriminator_scale_floor: float = 0.01
     discriminator_keys: tuple[str, ...] = ("observation.object",)
     discriminator_actions: bool = False
     discriminator_dims: tuple[int, ...] = (100, 64)
@@ -181,8 +183,9 @@ class GAILPPOConfig:
                 raise ConfigError(f"algo.{name} must be non-negative, got {getattr(self, name)}")
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"algo.episode_length must be at least 1 or none, got {self.episode_length}")
-        if not self.input_scale_floor > 0:
-            raise ConfigError(f"algo.input_scale_floor must be positive, got {self.input_scale_floor}")
+        for name in ("input_scale_floor", "discriminator_scale_floor"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"algo.{name} must be positive, got {getattr(self, name)}")
         if self.discriminator_max_accuracy is not None and not 0.5 < self.discriminator_max_accuracy <= 1.0:
             raise ConfigError(
                 f"algo.discriminator_max_accuracy must lie in (0.5, 1] or be none, got {self.discriminator_max_accuracy}"
