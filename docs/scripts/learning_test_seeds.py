@@ -6,8 +6,8 @@
 Runs the test's own `<name>_scores` (or `<name>_gaps`) function, on the same scripted
 Lift dataset (collected once into the cache), with one torch thread and oneDNN on or off
 (`torch.backends.mkldnn.enabled`), and appends one JSON line to `--out`: the test, seed,
-float path, its command, the scores, the wall time, the machine (CPU capability, load), the
-library versions and the commit.
+float path, its command, the scores, the wall time, the dataset's digest (the SHA-256 of its
+`meta/checksums.json`), the machine (CPU capability, load), the library versions and the commit.
 `--override` changes the GAIL + PPO test's settings (config overrides on top of its
 budget) to probe them.
 """
@@ -15,6 +15,7 @@ budget) to probe them.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import sys
 import time
@@ -60,6 +61,12 @@ def main() -> None:
         **({"overrides": args.override} if args.override else {}),
         "scores": scores,
         "seconds": round(time.time() - start, 1),
+        # the demonstrations' files, pinned (the run records' dataset digest): two machines' records
+        # tell whether their runs started from the same data
+        "dataset": {
+            "path": portable_record(str(dataset), Path.cwd()),
+            "checksums_sha256": hashlib.sha256((dataset / "meta" / "checksums.json").read_bytes()).hexdigest(),
+        },
         "machine": machine_state(),  # CPU capability, load, threads
         "versions": library_versions(),
         "code": git_state(ROOT),
