@@ -16,6 +16,7 @@ from manipagents.envs import make_env
 from manipagents.envs.collect import cached_demonstrations
 from manipagents.envs.rewards import LIFT_STAGES
 from manipagents.envs.tasks.lift import Lift
+from manipagents.envs.transforms import ActionDropping
 from manipagents.modules.actor_critic import EncodedMLP
 from manipagents.trainers import ConfigError, apply_overrides, get_preset, load_checkpoint, load_policy
 from manipagents.trainers.algorithms.gail_ppo import ARM_KEYS, network_keys
@@ -33,6 +34,7 @@ from manipagents.trainers.online import (
     evaluate_stages,
     make_collector,
     make_curriculum,
+    make_online_eval_env,
     make_training_env,
     resume_online,
     stage_rates,
@@ -215,6 +217,64 @@ def test_the_discriminator_pauses_while_its_accuracy_reaches_the_cap(demos):
     before = [p.detach().clone() for p in params()]
     metrics = trainer.discriminator_updates(batch)
     assert metrics["discriminator/skipped"] == 1.0 and not moved(before)
+
+
+@pytest.mark.parametrize("value", ["-0.1", "1.0"])
+def test_an_action_dropping_probability_outside_its_range_is_rejected(value):
+    with pytest.raises(ConfigError, match=rf"algo.action_dropping .*\[0, 1\), got {value}"):
+        _config(f"algo.action_dropping={value}")
+
+
+def test_training_envs_drop_actions_as_app_b_and_the_batch_keeps_the_policys_action(demos):
+    config = _config("algo.action_dropping=0.5", "algo.num_envs=4", "algo.window=40")
+    _, parts = _parts(config, demos)
+    batches = _batches(config, parts, demos, 2)
+    frames, dropped_steps = 0, 0
+    for batch in batches:
+        nxt = batch["next"]
+        action, executed, dropped = batch["action"], nxt["action_executed"], nxt["action_dropped"].squeeze(-1)
+        first = batch["is_init"].squeeze(-1)
+        assert not (dropped & first).any()  # an episode's first action is always executed
+        assert torch.equal(executed[~dropped], action[~dropped])
+        # a dropped step repeats the action executed one step before, in the same env and episode
+        later = dropped[:, 1:] & ~first[:, 1:]
+        assert torch.equal(executed[:, 1:][later], executed[:, :-1][later])
+        frames += (~first).sum().item()
+        dropped_steps += dropped.sum().item()
+        trainer = OnlineTrainer(config, parts, _probe_spec(config), demonstrations=None, factories=None, run_dir=None)
+        assert trainer.batch_statistics(batch)["train/action_dropped"] == pytest.approx(dropped.float().mean().item())
+    # 296 steps after the first of an episode, each dropped with probability 0.5: 0.5 +- 0.09 is 3.1 sigma
+    assert abs(dropped_steps / frames - 0.5) < 0.09, (dropped_steps, frames)
+    eval_env = make_online_eval_env(config, parts, num_envs=2, obs_mode="low_dim", seed=0)
+    assert not any(isinstance(t, ActionDropping) for t in eval_env.transform)  # evaluation never drops
+    eval_env.close()
+
+
+def test_fine_tuning_with_action_dropping_starts_from_the_given_weights(demos, tmp_path):
+    # App. B: a trained policy trained on with dropped actions (here with zero learning rates, so that
+    # the fine-tuned run's weights must be exactly the ones it was given)
+    first = train_online(_config("algo.total_frames=20", "eval.every_epochs=0", f"output_dir={tmp_path / 'a'}",
+                                 f"dataset={demos.root}"), source=demos)
+    weights = first.run_dir / "checkpoints" / "last.pt"
+    frozen = ["algo.policy_lr=0", "algo.value_lr=0", "algo.discriminator_lr=0"]
+    tuned = train_online(_config("algo.total_frames=40", "eval.every_epochs=0", f"output_dir={tmp_path / 'b'}",
+                                 f"dataset={demos.root}", f"train.init_weights={weights}", "algo.action_dropping=0.5",
+                                 *frozen), source=demos)
+    before = load_checkpoint(weights)["model"]
+    after = load_checkpoint(tuned.run_dir / "checkpoints" / "last.pt")["model"]
+    assert before.keys() == after.keys()
+    assert all(torch.equal(before[k], after[k]) for k in before if "beta" not in k)  # statistics included
+    assert all(0.0 < row["train/action_dropped"] < 1.0 for row in tuned.history)
+    assert "train/action_dropped" not in first.history[0]
+
+
+def test_without_action_dropping_the_training_envs_execute_every_action(demos):
+    config = _config()
+    _, parts = _parts(config, demos)
+    env = make_training_env(config, parts, None, seed=0)
+    assert not any(isinstance(t, ActionDropping) for t in env.transform)
+    assert "action_dropped" not in env.rollout(3)["next"].keys()
+    env.close()
 
 
 @pytest.mark.parametrize("value", ["0.5", "1.01"])

@@ -109,9 +109,13 @@ def make_training_env(
     Episodes end at `algo.episode_length` only (no termination at success, App. C), the
     task reward is `algo.reward`, the privileged state is emitted when the value reads
     it, image policies get the low-dim features too (the auxiliary target), and plain
-    resets draw from `curriculum` when it is given.
+    resets draw from `curriculum` when it is given. With `algo.action_dropping = p > 0`
+    each policy action is dropped with probability `p` (`ActionDropping`, App. B; its
+    stream seeded from `seed`): the batch keeps the policy's action under `"action"`,
+    which PPO scores, and the executed one under `("next", "action_executed")`.
     """
     from manipagents.envs.torchrl_env import ManipulationTorchEnv, wrap_env
+    from manipagents.envs.transforms import ActionDropping
 
     algo: GAILPPOConfig = config.algo
     extra = ("privileged",) if algo.value_input == "privileged" else ()
@@ -121,6 +125,8 @@ def make_training_env(
         curriculum=curriculum,
     )
     env = wrap_env(create, 1, horizon=_episode_length(config), seed=seed)
+    if algo.action_dropping > 0:
+        env.append_transform(ActionDropping(algo.action_dropping, seed=derive_seed(seed, 7)))
     return _with_transforms(env, parts)
 
 
@@ -456,14 +462,17 @@ class OnlineTrainer:
         return metrics
 
     def batch_statistics(self, batch: TensorDictBase) -> dict[str, float]:
-        """Mean per-step task and GAIL rewards, and the episodes that ended in the batch."""
+        """Mean per-step task and GAIL rewards (and share of dropped actions), and the episodes that ended in the batch."""
         nxt = batch.get("next")
-        return {
+        statistics = {
             "train/task_reward": float(nxt.get("reward_task").mean()),
             "train/gail_reward": float(nxt.get("reward_gail").mean()),
             "train/stage": float(nxt.get("stage").float().mean()),
-            **self.tracker.update(batch),
         }
+        dropped = nxt.get("action_dropped", None)
+        if dropped is not None:
+            statistics["train/action_dropped"] = float(dropped.float().mean())
+        return {**statistics, **self.tracker.update(batch)}
 
     def ppo_updates(self, batch: TensorDictBase) -> dict[str, float]:
         """`ppo_updates` policy and value steps on the batch's windows, advantages fixed; then adapt `beta`."""

@@ -72,6 +72,9 @@ class GAILPPOConfig:
         reward_clip: clip of `r_gail = -log(1 - D)` (10).
         curriculum: start training episodes from demonstration states (Sec. III-B2).
         curriculum_eps: probability of a random initial state instead (their epsilon).
+        action_dropping: probability that the training envs drop each policy action and
+            repeat the last executed one (App. B: 0.5, for fine-tuning a trained policy
+            given by `train.init_weights`); 0 steps every action. Evaluation envs never drop.
         episode_length: fixed length of training episodes (App. C: Lift 100, Stack 500);
             None uses `eval.horizon` or the task's default.
         num_envs: environments stepped together by the collector.
@@ -131,6 +134,7 @@ class GAILPPOConfig:
     reward_clip: float = 10.0
     curriculum: bool = True
     curriculum_eps: float = 0.1
+    action_dropping: float = 0.0
     episode_length: int | None = None
     num_envs: int = 8
     window: int = 50
@@ -181,6 +185,11 @@ class GAILPPOConfig:
         for name in ("discriminator_updates", "auxiliary_updates", "gradient_penalty", "discriminator_entropy"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"algo.{name} must be non-negative, got {getattr(self, name)}")
+        if not 0.0 <= self.action_dropping < 1.0:
+            raise ConfigError(
+                f"algo.action_dropping is the probability of dropping an action and must lie in [0, 1), "
+                f"got {self.action_dropping}"
+            )
         if self.episode_length is not None and self.episode_length < 1:
             raise ConfigError(f"algo.episode_length must be at least 1 or none, got {self.episode_length}")
         for name in ("input_scale_floor", "discriminator_scale_floor"):
