@@ -17,6 +17,7 @@ from manipagents.envs.collect import cached_demonstrations
 from manipagents.envs.rewards import LIFT_STAGES
 from manipagents.envs.tasks.lift import Lift
 from manipagents.envs.transforms import ActionDropping
+from manipagents.losses import KL_BETA_BOUNDS, adapt_kl_beta
 from manipagents.modules.actor_critic import EncodedMLP
 from manipagents.trainers import ConfigError, apply_overrides, get_preset, load_checkpoint, load_policy
 from manipagents.trainers.algorithms.gail_ppo import ARM_KEYS, network_keys
@@ -28,7 +29,6 @@ from manipagents.trainers.online import (
     OnlineTrainer,
     _factories,
     _probe_spec,
-    adapt_kl_beta,
     check_action_spec,
     demonstration_buffer,
     evaluate_stages,
@@ -288,6 +288,22 @@ def test_kl_beta_follows_the_distributed_ppo_rule():
     assert adapt_kl_beta(ppo, 0.02) == 2.0  # above 1.5 dtarg: doubled
     assert adapt_kl_beta(ppo, 0.01) == 2.0  # inside [dtarg / 1.5, 1.5 dtarg]: kept
     assert adapt_kl_beta(ppo, 0.001) == 1.0  # below dtarg / 1.5: halved
+
+
+def test_kl_beta_stays_within_its_bounds_and_recovers_from_the_floor():
+    # without a floor, 150 halvings from 1 underflow float32 to exactly 0, where doubling is stuck
+    ppo = type("P", (), {"dtarg": 0.01, "beta": torch.tensor(1.0)})()
+    low, high = KL_BETA_BOUNDS
+    for _ in range(200):
+        adapt_kl_beta(ppo, 0.0)
+    assert float(ppo.beta) == pytest.approx(low)
+    doublings = 0
+    while adapt_kl_beta(ppo, 1.0) < 1.0:
+        doublings += 1
+    assert doublings == 13  # 1e-4 * 2^14 > 1
+    for _ in range(200):
+        adapt_kl_beta(ppo, 1.0)
+    assert float(ppo.beta) == pytest.approx(high)
 
 
 def test_episode_tracker_joins_episodes_across_windows():

@@ -9,12 +9,14 @@ from manipagents.losses.cql import CQLLoss
 from manipagents.losses.gail import GAILDiscriminatorLoss, HybridReward, gail_reward
 from manipagents.losses.hbc import HBC_MODES, HBCLoss
 from manipagents.losses.iris import IRISLoss
-from manipagents.losses.ppo import PPO_LOSSES, PPO_VALUE_ESTIMATORS, make_ppo_loss
+from manipagents.losses.ppo import KL_BETA_BOUNDS, PPO_LOSSES, PPO_VALUE_ESTIMATORS, adapt_kl_beta, make_ppo_loss
 
 __all__ = [
     "AuxiliaryStateLoss",
+    "KL_BETA_BOUNDS",
     "PPO_LOSSES",
     "PPO_VALUE_ESTIMATORS",
+    "adapt_kl_beta",
     "make_ppo_loss",
     "BCLoss",
     "BCQLoss",

@@ -16,7 +16,8 @@ and one of TorchRL's value estimators:
 
 TorchRL's `KLPENPPOLoss` adapts `beta` at every call (doubled when the batch's mean KL
 exceeds `1.5 dtarg`, halved below `dtarg / 1.5`), not once per collected batch as
-distributed PPO does; with many small updates per batch it can shrink towards zero.
+distributed PPO does; with many small updates per batch it can shrink towards zero. So
+build the loss with `increment = decrement = 1` and call `adapt_kl_beta` once per batch.
 
 The LSTM is trained by truncated backpropagation through time over the same `[B, K]`
 windows: the loss runs the actor in recurrent mode from the hidden state stored at each
@@ -33,7 +34,7 @@ from torchrl.objectives import ClipPPOLoss, KLPENPPOLoss, PPOLoss, ValueEstimato
 
 from manipagents.modules.policies import is_recurrent
 
-__all__ = ["PPO_LOSSES", "PPO_VALUE_ESTIMATORS", "make_ppo_loss"]
+__all__ = ["KL_BETA_BOUNDS", "PPO_LOSSES", "PPO_VALUE_ESTIMATORS", "adapt_kl_beta", "make_ppo_loss"]
 
 PPO_LOSSES: dict[str, type[PPOLoss]] = {"klpen": KLPENPPOLoss, "clip": ClipPPOLoss}
 PPO_VALUE_ESTIMATORS: dict[str, ValueEstimators] = {"td1": ValueEstimators.TD1, "gae": ValueEstimators.GAE}
@@ -128,3 +129,27 @@ def make_ppo_loss(
     if is_recurrent(actor):
         ppo.register_forward_pre_hook(_check_windows)
     return ppo
+
+
+#: the range `adapt_kl_beta` keeps `beta` in
+KL_BETA_BOUNDS = (1e-4, 1e4)
+
+
+def adapt_kl_beta(ppo: Any, kl: float, bounds: tuple[float, float] = KL_BETA_BOUNDS) -> float:
+    """Distributed PPO's rule, once per batch: `beta *= 2` if `kl > 1.5 dtarg`, `beta /= 2` if `kl < dtarg / 1.5`,
+    kept within `bounds`.
+
+    The bounds are ours. Without them a policy whose updates stay below the target for a
+    few hundred batches halves `beta` into float underflow: measured on the low-dim Lift
+    preset, `beta` reached exactly 0 after 680 batches, where doubling can no longer raise
+    it, and the KL then grew to 2.5-12x the target with no penalty left. From the floor
+    `beta` is back at 1 within 14 doublings.
+
+    Returns the new `beta`.
+    """
+    if kl > 1.5 * ppo.dtarg:
+        ppo.beta.data *= 2.0
+    elif kl < ppo.dtarg / 1.5:
+        ppo.beta.data /= 2.0
+    ppo.beta.data.clamp_(*bounds)
+    return float(ppo.beta)

@@ -10,7 +10,7 @@ Per collected batch (one "epoch" here: `num_envs` envs stepped for `K` steps, a
 2. the value estimator computes K-step returns (or GAE) over the windows once, then
    `ppo_updates` PPO steps update the policy (truncated BPTT over the windows) and the
    value; with the adaptive KL penalty, `beta` adapts once from the batch's final KL
-   (distributed PPO's rule, not TorchRL's per-call rule);
+   (distributed PPO's rule, not TorchRL's per-call rule, kept within `manipagents.losses.KL_BETA_BOUNDS`);
 3. `discriminator_updates` steps of the discriminator against demonstration batches
    (from [`make_replay_buffer`][manipagents.data.make_replay_buffer]`(..., "step")`),
    skipped while its accuracy is at least `discriminator_max_accuracy` when that is set;
@@ -45,6 +45,7 @@ from tqdm.auto import tqdm
 
 from manipagents.data.errors import DatasetError
 from manipagents.data.keys import feature_to_key, key_to_feature
+from manipagents.losses import adapt_kl_beta
 
 from .algorithms.gail_ppo import GAILPPOConfig, GAILPPOLosses, network_keys
 from .checkpoint import capture_rng_state, load_checkpoint, restore_rng_state, save_checkpoint
@@ -655,18 +656,6 @@ class OnlineTrainer:
         self.epoch, self.frames = int(payload["epoch"]), int(payload["step"])
         self.selection.load_state_dict(payload["trainer"]["selection"])
         self.logger.load_state_dict(payload["trainer"]["logger"])
-
-
-def adapt_kl_beta(ppo: Any, kl: float) -> float:
-    """Distributed PPO's rule, once per batch: `beta *= 2` if `kl > 1.5 dtarg`, `beta /= 2` if `kl < dtarg / 1.5`.
-
-    Returns the new `beta`.
-    """
-    if kl > 1.5 * ppo.dtarg:
-        ppo.beta.data *= 2.0
-    elif kl < ppo.dtarg / 1.5:
-        ppo.beta.data /= 2.0
-    return float(ppo.beta)
 
 
 # --------------------------------------------------------------------------- entry points
