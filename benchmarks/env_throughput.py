@@ -26,7 +26,12 @@ loop, and ``gymnasium.vector.SyncVectorEnv`` of as many envs as each TorchRL row
 in turn is itself slower per step than one, through either API). The "floor" rows run the
 same envs with tasks that return a cached step instead of stepping MuJoCo: the cost of
 TorchRL's per-step work plus our wrapper, which bounds the ratio at
-``t_gym / (t_gym + t_floor)``. Rows run in alternating rounds; wall-clock and
+``t_gym / (t_gym + t_floor)``. Every row steps episodes of ``EPISODE`` steps (Lift's
+training episodes in the online preset) and resets between them, through its own API
+(``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL): with random
+actions and no reset the arm ends up pressed against the table or its joint limits,
+where a MuJoCo step costs more, so rows whose envs never reset would time other physics
+than rows that do. Rows run in alternating rounds; wall-clock and
 process-CPU rates are both reported (on a shared machine the CPU-time ratio is the
 steadier one).
 """
@@ -43,6 +48,9 @@ import time
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
+
+#: steps per episode of every row of the TorchRL section
+EPISODE = 100
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
@@ -125,23 +133,32 @@ def _rates(run, steps: int) -> tuple[float, float]:
 
 
 def _gym_runner(num_envs: int, steps: int):
-    """A timed run of ``steps`` env steps through the gymnasium API (``SyncVectorEnv`` for several)."""
+    """A timed run of ``steps`` env steps through the gymnasium API (``SyncVectorEnv`` for several),
+    in episodes of ``EPISODE`` steps."""
     import gymnasium
 
     from manipagents.envs import Lift
 
+    def lift():
+        return gymnasium.wrappers.TimeLimit(Lift(terminate_on_success=False), EPISODE)
+
     rng = np.random.default_rng(0)
     if num_envs == 1:
-        env = Lift(terminate_on_success=False)
+        env = lift()
         actions = rng.uniform(-1, 1, (steps, 7)).astype(np.float32)
+
+        def step(a):
+            if env.step(a)[3]:  # truncated at EPISODE steps
+                env.reset()
     else:
-        env = gymnasium.vector.SyncVectorEnv([lambda: Lift(terminate_on_success=False)] * num_envs)
+        env = gymnasium.vector.SyncVectorEnv([lift] * num_envs)  # resets ended envs on their next step
         actions = rng.uniform(-1, 1, (steps // num_envs, num_envs, 7)).astype(np.float32)
+        step = env.step
     env.reset(seed=0)
 
     def run():
         for a in actions:
-            env.step(a)
+            step(a)
 
     return run, len(actions) * num_envs
 
@@ -201,7 +218,7 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
     from manipagents.envs.torchrl_env import ManipulationTorchEnv
 
     torch.set_num_threads(1)
-    horizon = 10**9
+    horizon = EPISODE
     task = dict(terminate_on_success=False)
 
     def wrapped(base):
