@@ -28,10 +28,8 @@ same envs with tasks that return a cached step instead of stepping MuJoCo: the c
 TorchRL's per-step work plus our wrapper, which bounds the ratio at
 ``t_gym / (t_gym + t_floor)``. Every row steps episodes of ``EPISODE`` steps (Lift's
 training episodes in the online preset) and resets between them, through its own API
-(``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL): with random
-actions and no reset the arm ends up pressed against the table or its joint limits,
-where a MuJoCo step costs more, so rows whose envs never reset would time other physics
-than rows that do. Rows run in alternating rounds; wall-clock and
+(``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL), so that every
+row does the same work, resets included. Rows run in alternating rounds; wall-clock and
 process-CPU rates are both reported (on a shared machine the CPU-time ratio is the
 steadier one).
 """
