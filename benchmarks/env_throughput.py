@@ -46,12 +46,12 @@ import time
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
-
-#: steps per episode of every row of the TorchRL section
-EPISODE = 100
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+
+#: steps per episode of every row of the TorchRL section
+EPISODE = 100
 
 ROBOSUITE_SCRIPT = r"""
 import json, os, sys, time

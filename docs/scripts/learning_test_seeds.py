@@ -15,7 +15,6 @@ budget) to probe them.
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 import time
@@ -43,7 +42,7 @@ def main() -> None:
     torch.backends.mkldnn.enabled = args.mkldnn == "on"
     sys.path.insert(0, str(ROOT))
     from manipagents.envs.collect import cached_demonstrations
-    from manipagents.trainers.provenance import git_state, library_versions, machine_state, portable_record
+    from manipagents.trainers.provenance import dataset_digest, git_state, library_versions, machine_state, portable_record
     from tests.trainers import test_learning
 
     run = getattr(test_learning, f"{args.name}_scores", None) or getattr(test_learning, f"{args.name}_gaps")
@@ -65,7 +64,7 @@ def main() -> None:
         # tell whether their runs started from the same data
         "dataset": {
             "path": portable_record(str(dataset), Path.cwd()),
-            "checksums_sha256": hashlib.sha256((dataset / "meta" / "checksums.json").read_bytes()).hexdigest(),
+            "checksums_sha256": dataset_digest(dataset),
         },
         "machine": machine_state(),  # CPU capability, load, threads
         "versions": library_versions(),

@@ -229,6 +229,7 @@ def test_training_envs_drop_actions_as_app_b_and_the_batch_keeps_the_policys_act
     config = _config("algo.action_dropping=0.5", "algo.num_envs=4", "algo.window=40")
     _, parts = _parts(config, demos)
     batches = _batches(config, parts, demos, 2)
+    trainer = OnlineTrainer(config, parts, _probe_spec(config), demonstrations=None, factories=None, run_dir=None)
     frames, dropped_steps = 0, 0
     for batch in batches:
         nxt = batch["next"]
@@ -241,7 +242,6 @@ def test_training_envs_drop_actions_as_app_b_and_the_batch_keeps_the_policys_act
         assert torch.equal(executed[:, 1:][later], executed[:, :-1][later])
         frames += (~first).sum().item()
         dropped_steps += dropped.sum().item()
-        trainer = OnlineTrainer(config, parts, _probe_spec(config), demonstrations=None, factories=None, run_dir=None)
         assert trainer.batch_statistics(batch)["train/action_dropped"] == pytest.approx(dropped.float().mean().item())
     # 296 steps after the first of an episode, each dropped with probability 0.5: 0.5 +- 0.09 is 3.1 sigma
     assert abs(dropped_steps / frames - 0.5) < 0.09, (dropped_steps, frames)

@@ -55,6 +55,7 @@ __all__ = [
     "read_run_record",
     "git_state",
     "machine_state",
+    "dataset_digest",
     "library_versions",
     "portable_record",
 ]
@@ -125,18 +126,23 @@ def library_versions() -> dict[str, str | None]:
     return {"python": platform.python_version(), **{name: version(name) for name in _PACKAGES}}
 
 
+def dataset_digest(root: str | Path | None) -> str | None:
+    """The SHA-256 of the dataset's `meta/checksums.json`, which pins every file's content
+    (`None` without a dataset or without that file)."""
+    checksums = Path(root) / "meta" / "checksums.json" if root is not None else None
+    return hashlib.sha256(checksums.read_bytes()).hexdigest() if checksums and checksums.is_file() else None
+
+
 def _dataset(config: TrainConfig, source: Any) -> dict[str, Any]:
     meta = getattr(source, "meta", None) or {}
     root = getattr(source, "root", None) or config.dataset
-    checksums = Path(root) / "meta" / "checksums.json" if root is not None else None
-    digest = hashlib.sha256(checksums.read_bytes()).hexdigest() if checksums and checksums.is_file() else None
     return {
         "path": None if root is None else str(root),
         "profile": meta.get("profile"),
         "recipe_version": meta.get("recipe_version"),
         "seed": meta.get("seed"),
         "action_dropping": meta.get("action_dropping"),
-        "checksums_sha256": digest,
+        "checksums_sha256": dataset_digest(root),
     }
 
 
