@@ -139,11 +139,11 @@ def adapt_kl_beta(ppo: Any, kl: float, bounds: tuple[float, float] = KL_BETA_BOU
     """Distributed PPO's rule, once per batch: `beta *= 2` if `kl > 1.5 dtarg`, `beta /= 2` if `kl < dtarg / 1.5`,
     kept within `bounds`.
 
-    The bounds are ours. Without them a policy whose updates stay below the target for a
-    few hundred batches halves `beta` into float underflow: measured on the low-dim Lift
-    preset, `beta` reached exactly 0 after 680 batches, where doubling can no longer raise
-    it, and the KL then grew to 2.5-12x the target with no penalty left. From the floor
-    `beta` is back at 1 within 14 doublings.
+    The bounds are ours. Without them a policy whose updates stay below the target for most
+    of a couple of hundred batches halves `beta` into float underflow: measured on the low-dim
+    Lift preset, `beta` fell from 4,096 to exactly 0 within 175 batches (halved in 166), where
+    doubling can no longer raise it, and from 400 batches later the KL averaged 4-14x the
+    target with no penalty left. From the floor `beta` is back above 1 within 14 doublings.
 
     Returns the new `beta`.
     """
