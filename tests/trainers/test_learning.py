@@ -17,6 +17,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from manipagents.envs.rewards import LIFT_STAGES
+
 from .lift_learning import (
     EVAL_SEED,
     lift_config,
@@ -233,8 +235,9 @@ GAIL_PPO_ROLLOUTS = 20
 
 
 def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict[str, float]:
-    """Mean gripper-to-cube distance (m) of the final weights over `rollouts` full-length episodes
-    from Lift's random initial states (mean action), and the share reaching each stage; for the
+    """Mean staged task return (App. C: reach 0.125, lift 1.0 per step) and gripper-to-cube distance
+    (m) of the final weights over `rollouts` full-length episodes from Lift's random initial states
+    (mean action), and the share reaching each stage; for the
     records also the mean closest approach, the first and last frames' distance and the share
     of frames within 10 cm."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
@@ -251,8 +254,11 @@ def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict
         env.close()
     assert rollout.shape == (rollouts, horizon), "an episode ended early"
     distance = rollout["next", "observation", "object"][..., 7:10].norm(dim=-1)  # Lift: eef - cube
-    stage = rollout["next", "stage"].squeeze(-1).amax(-1)
+    stages = rollout["next", "stage"].squeeze(-1)
+    stage = stages.amax(-1)
+    task_return = torch.tensor(LIFT_STAGES.values)[stages.long()].sum(-1)  # the staged reward of App. C
     return {
+        "return": float(task_return.mean()),
         "distance": float(distance.mean()),
         "closest": float(distance.amin(-1).mean()),
         "final": float(distance[:, -1].mean()),
