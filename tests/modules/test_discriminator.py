@@ -121,3 +121,32 @@ def test_standardize_uses_the_mean_and_floored_std_of_the_samples_and_travels_wi
 def test_standardize_rejects_samples_without_its_keys():
     with pytest.raises(KeyError, match="lack"):
         Discriminator({OBJECT: (10,)}).standardize(TensorDict({ARM: torch.zeros(4, 3)}, [4]))
+
+
+def test_feature_dims_read_only_those_entries_and_standardise_them_alone():
+    # App. C, block lifting: the discriminator reads the gripper-to-block displacement only
+    disc = Discriminator({OBJECT: (10,)}, feature_dims=(7, 8, 9))
+    assert disc.mlp[0].in_features == 3
+    samples = _batch(8)
+    disc.standardize(samples, min_scale=1e-3)
+    displacement = samples[OBJECT][:, 7:10]
+    torch.testing.assert_close(disc.feature_loc, displacement.mean(0))
+    torch.testing.assert_close(disc.feature_scale, displacement.std(0))
+    expected = disc.mlp((displacement - disc.feature_loc) / disc.feature_scale)
+    torch.testing.assert_close(disc.logits(samples), expected)
+    batch = _batch(5, requires_grad=True)
+    disc(batch)["disc_logit"].sum().backward()
+    grad = batch[OBJECT].grad
+    assert grad[:, 7:10].abs().sum() > 0 and torch.all(grad[:, :7] == 0), "gradient reached the cube's pose"
+    changed = batch.detach().clone()
+    changed[OBJECT][:, :7] = torch.randn(5, 7) * 100
+    assert torch.equal(disc(changed)["disc_logit"], disc(batch.detach())["disc_logit"])
+    rebuilt = Discriminator({OBJECT: (10,)}, feature_dims=(7, 8, 9))
+    rebuilt.load_state_dict(disc.state_dict())
+    torch.testing.assert_close(rebuilt.logits(samples), expected)
+
+
+@pytest.mark.parametrize("dims", [(), (7, 7), (10,), (-1,)])
+def test_bad_feature_dims_are_rejected_with_the_input_width(dims):
+    with pytest.raises(ValueError, match=r"distinct indices in \[0, 10\)"):
+        Discriminator({OBJECT: (10,)}, feature_dims=dims)

@@ -141,6 +141,17 @@ def test_each_network_reads_only_its_own_keys_and_optimisers_partition_them(demo
     assert lrs == {"policy": config.algo.policy_lr, "value": config.algo.value_lr, "discriminator": config.algo.discriminator_lr}
 
 
+def test_discriminator_feature_dims_select_app_c_s_displacement_and_are_standardised_on_it(demos):
+    config = _config("algo.discriminator_feature_dims=[7,8,9]")  # Lift: gripper minus cube (App. C)
+    spec, parts = _parts(config, demos)
+    standardize_networks(config, parts, spec, demos)
+    discriminator = parts.loss.discriminator_loss.discriminator
+    assert discriminator.mlp[0].in_features == 3
+    displacement = demos.as_tensordict()["observation", "object"][..., 7:10].reshape(-1, 3)
+    torch.testing.assert_close(discriminator.feature_loc, displacement.mean(0))
+    torch.testing.assert_close(discriminator.feature_scale, displacement.std(0).clamp_min(config.algo.discriminator_scale_floor))
+
+
 def _batches(config, parts, demos, count):
     curriculum = make_curriculum(config, demos)
     collector = make_collector(

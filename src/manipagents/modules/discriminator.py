@@ -49,6 +49,10 @@ class Discriminator(TensorDictModuleBase):
             of one sample of each (low-dimensional, no batch dimensions).
         action_dim: size of the action, or `None` for a state-only discriminator.
         hidden_dims: MLP hidden sizes, `(100, 64)` in App. A.
+        feature_dims: indices of the entries of the concatenated input that the MLP
+            reads, `None` for all of them. App. C names a subset of the object features
+            per task (block lifting: only the gripper-to-block displacement, dims 7-9 of
+            Lift's `object` vector); the rest (the cube's pose) is never read.
         action_key: where the action is read. Defaults to `"action"`.
         out_key: where the logit is written. Defaults to `"disc_logit"`.
 
@@ -70,6 +74,7 @@ class Discriminator(TensorDictModuleBase):
         *,
         action_dim: int | None = None,
         hidden_dims: Sequence[int] = (100, 64),
+        feature_dims: Sequence[int] | None = None,
         action_key: NestedKey = "action",
         out_key: NestedKey = "disc_logit",
     ) -> None:
@@ -89,14 +94,26 @@ class Discriminator(TensorDictModuleBase):
                 raise ValueError(f"{action_key!r} is both a feature and the action key")
             shapes[action_key] = (int(action_dim),)
         self.encoder = ObservationEncoder(shapes)
+        width = self.encoder.out_dim
+        if feature_dims is not None:
+            dims = [int(i) for i in feature_dims]
+            if not dims or len(set(dims)) != len(dims) or not all(0 <= i < width for i in dims):
+                raise ValueError(
+                    f"feature_dims must be distinct indices in [0, {width}) of the discriminator's "
+                    f"{width}-D input ({self.encoder.in_keys}), got {list(feature_dims)}"
+                )
+            width = len(dims)
+            self.register_buffer("feature_index", torch.tensor(dims, dtype=torch.long))
+        else:
+            self.feature_index = None
         self.mlp = MLP(
-            in_features=self.encoder.out_dim,
+            in_features=width,
             out_features=1,
             num_cells=list(hidden_dims),
             activation_class=nn.Tanh,
         )
-        self.register_buffer("feature_loc", torch.zeros(self.encoder.out_dim))
-        self.register_buffer("feature_scale", torch.ones(self.encoder.out_dim))
+        self.register_buffer("feature_loc", torch.zeros(width))
+        self.register_buffer("feature_scale", torch.ones(width))
         self.in_keys: list[NestedKey] = list(self.encoder.in_keys)
         self.out_keys: list[NestedKey] = [unravel_key(out_key)]
         self.reads_action = action_dim is not None
@@ -110,7 +127,12 @@ class Discriminator(TensorDictModuleBase):
                 present = sorted(tensordict.keys(include_nested=True, leaves_only=True), key=str)
                 raise KeyError(f"the discriminator reads {key!r}, which this TensorDict lacks; it holds {present}")
             values.append(value)
-        return self.mlp((self.encoder(*values) - self.feature_loc) / self.feature_scale)
+        return self.mlp((self._features(values) - self.feature_loc) / self.feature_scale)
+
+    def _features(self, values: Sequence[torch.Tensor]) -> torch.Tensor:
+        """The concatenated inputs `[*B, D]`, restricted to `feature_dims` when given."""
+        x = self.encoder(*values)
+        return x if self.feature_index is None else x.index_select(-1, self.feature_index)
 
     @torch.no_grad()
     def standardize(self, samples: TensorDictBase, *, min_scale: float = 1e-2) -> None:
@@ -127,7 +149,7 @@ class Discriminator(TensorDictModuleBase):
         flat = samples.select(*self.in_keys).reshape(-1)
         if flat.numel() < 2:
             raise ValueError(f"standardising needs at least 2 samples, got {flat.numel()}")
-        x = self.encoder(*(flat.get(key) for key in self.in_keys))
+        x = self._features([flat.get(key) for key in self.in_keys])
         self.feature_loc.copy_(x.mean(0))
         self.feature_scale.copy_(x.std(0).clamp_min(min_scale))
 

@@ -118,6 +118,8 @@ class GAILPPOConfig:
         discriminator_actions: also feed the action to the discriminator (Fig. 5a: states
             alone work).
         discriminator_dims: the discriminator's MLP (App. A: 100, 64).
+        discriminator_feature_dims: indices of the discriminator's concatenated input it
+            reads (App. C's object-centric feature per task), none for all of it.
         gradient_penalty: weight of the discriminator's gradient penalty (0: none).
         discriminator_entropy: weight of the discriminator's entropy bonus (0: none), which
             keeps `D` from saturating on the policy's frames, where `r_gail` would vanish.
@@ -166,6 +168,7 @@ class GAILPPOConfig:
     discriminator_keys: tuple[str, ...] = ("observation.object",)
     discriminator_actions: bool = False
     discriminator_dims: tuple[int, ...] = (100, 64)
+    discriminator_feature_dims: tuple[int, ...] | None = None
     gradient_penalty: float = 0.0
     discriminator_entropy: float = 0.0
     discriminator_max_accuracy: float | None = None
@@ -301,6 +304,7 @@ def _networks(config: TrainConfig, spec: DataSpec):
         _shapes(spec, keys["discriminator"], "discriminator"),
         action_dim=spec.action_dim if algo.discriminator_actions else None,
         hidden_dims=algo.discriminator_dims,
+        feature_dims=algo.discriminator_feature_dims,
     )
     return policy, value, discriminator
 
