@@ -49,6 +49,7 @@ def main() -> None:
     if args.override and args.name != "gail_ppo":
         parser.error("--override applies to the gail_ppo test only")
     dataset = cached_demonstrations("Lift", RECIPES.get(args.name, "ph"), EPISODES.get(args.name, 100))
+    code = git_state(ROOT)  # the code that runs: read before the run, not after it
     start = time.time()
     folder = "-".join([f"{args.name}-s{args.seed}-mkldnn_{args.mkldnn}", *args.override])
     scores = run(dataset, args.runs / folder, args.seed, *args.override)
@@ -68,7 +69,7 @@ def main() -> None:
         },
         "machine": machine_state(),  # CPU capability, load, threads
         "versions": library_versions(),
-        "code": git_state(ROOT),
+        "code": code,
     }
     print(json.dumps(record), flush=True)
     with args.out.open("a") as handle:
