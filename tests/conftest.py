@@ -1,4 +1,4 @@
-"""Test-wide settings: deterministic seeds, pinned threads, offscreen rendering."""
+"""Test-wide settings: deterministic seeds, pinned threads, offscreen rendering, parallel groups."""
 
 import os
 
@@ -10,6 +10,36 @@ import pytest
 import torch
 
 torch.set_num_threads(int(os.environ.get("MANIPAGENTS_TEST_THREADS", "1")))
+
+LEARNING_TESTS = "tests/trainers/test_learning.py"
+MAX_WORKERS = 4  # each worker holds a few GiB at most (the learning tests' runs); more would not shorten the longest group
+
+
+def pytest_xdist_auto_num_workers(config):
+    """`-n auto`: one worker per core this process may use, at most `MAX_WORKERS`."""
+    usable = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else range(os.cpu_count() or 1)
+    return max(1, min(len(usable), MAX_WORKERS))
+
+
+def pytest_collection_modifyitems(config, items):
+    """Groups for pytest-xdist's `--dist loadgroup` (the suite runs on every core, `-n auto`).
+
+    A test module is one group, so its module-scoped fixtures (datasets, trained runs, a Ray
+    instance) are built once, on one worker. The learning tests, most of the suite's time, are a
+    group each (the GAIL + PPO tests one together: they share a trained pair) and come first, so
+    that the workers start on them and finish together instead of one of them ending alone on the
+    longest.
+    """
+    for item in items:
+        path = item.nodeid.split("::")[0]
+        if path != LEARNING_TESTS:
+            group = path
+        elif "lift_gail_ppo" in item.fixturenames:
+            group = f"{path}::gail_ppo"
+        else:
+            group = item.nodeid
+        item.add_marker(pytest.mark.xdist_group(group))
+    items.sort(key=lambda item: item.nodeid.split("::")[0] != LEARNING_TESTS)  # stable: file order kept
 
 
 @pytest.fixture(autouse=True)
