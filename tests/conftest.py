@@ -26,20 +26,21 @@ def pytest_collection_modifyitems(config, items):
 
     A test module is one group, so its module-scoped fixtures (datasets, trained runs, a Ray
     instance) are built once, on one worker. The learning tests, most of the suite's time, are a
-    group each (the GAIL + PPO tests one together: they share a trained pair) and come first, so
-    that the workers start on them and finish together instead of one of them ending alone on the
-    longest.
+    group each (the GAIL + PPO tests one together: they share a trained pair) and come first, the
+    longest (GAIL + PPO, three runs) first of all, so that the workers finish together instead of
+    one of them ending alone on a long group.
     """
+    order = {}
     for item in items:
         path = item.nodeid.split("::")[0]
         if path != LEARNING_TESTS:
-            group = path
+            group, order[item.nodeid] = path, 2
         elif "lift_gail_ppo" in item.fixturenames:
-            group = f"{path}::gail_ppo"
+            group, order[item.nodeid] = f"{path}::gail_ppo", 0  # the longest group: three runs
         else:
-            group = item.nodeid
+            group, order[item.nodeid] = item.nodeid, 1
         item.add_marker(pytest.mark.xdist_group(group))
-    items.sort(key=lambda item: item.nodeid.split("::")[0] != LEARNING_TESTS)  # stable: file order kept
+    items.sort(key=lambda item: order[item.nodeid])  # stable: file order kept within each rank
 
 
 @pytest.fixture(autouse=True)
