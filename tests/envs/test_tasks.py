@@ -1,5 +1,7 @@
 """Physics and task logic of the MuJoCo tabletop tasks."""
 
+from pathlib import Path
+
 import gymnasium
 import mujoco
 import numpy as np
@@ -260,3 +262,23 @@ def test_bad_arguments_are_rejected():
         Lift(reward="dense")
     with pytest.raises(ValueError, match="shape"):
         Lift().step(np.zeros(6))
+
+
+# A known defect of the Lift model, found by a GAIL + PPO policy (docs/algorithms/gail-ppo.md):
+# the gripper, turning its wrist while it presses down on the cube, drives the cube 3 cm into the
+# table; the contact then ejects it more than 2.5 m upwards, and the lift stage (cube above
+# table + 4 cm) counts the flight as a lift. The fixture holds that episode's start state and
+# actions, replayed open loop. The test states what a sound model must do and is expected to fail
+# until the contact model changes (which changes every collected dataset); not strict, because
+# another MuJoCo version may part from this trajectory before the ejection.
+@pytest.mark.xfail(strict=False, reason="Lift's cube can be pressed into the table and ejected (docs/algorithms/gail-ppo.md)")
+def test_pressing_the_cube_into_the_table_does_not_launch_it():
+    episode = np.load(Path(__file__).parent / "fixtures" / "lift_cube_ejection.npz")
+    task = Lift()
+    obs, _ = task.reset(options={"state": episode["state"]})
+    rest = obs["object"][2]
+    heights = []
+    for action in episode["actions"]:
+        obs, *_ = task.step(action)
+        heights.append(obs["object"][2])
+    assert max(heights) < rest + 0.5, f"the cube rose {max(heights) - rest:.2f} m above its resting height"
