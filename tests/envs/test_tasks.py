@@ -271,14 +271,20 @@ def test_bad_arguments_are_rejected():
 # actions, replayed open loop. The test states what a sound model must do and is expected to fail
 # until the contact model changes (which changes every collected dataset); not strict, because
 # another MuJoCo version may part from this trajectory before the ejection.
-@pytest.mark.xfail(strict=False, reason="Lift's cube can be pressed into the table and ejected (docs/algorithms/gail-ppo.md)")
-def test_pressing_the_cube_into_the_table_does_not_launch_it():
-    episode = np.load(Path(__file__).parent / "fixtures" / "lift_cube_ejection.npz")
+CUBE_EJECTION = Path(__file__).parent / "fixtures" / "lift_cube_ejection.npz"
+
+
+def replay_cube_ejection() -> tuple[float, np.ndarray]:
+    """The cube's resting centre height and its centre height after each action of the
+    `CUBE_EJECTION` episode, replayed open loop from its start state."""
+    episode = np.load(CUBE_EJECTION)
     task = Lift()
     obs, _ = task.reset(options={"state": episode["state"]})
-    rest = obs["object"][2]
-    heights = []
-    for action in episode["actions"]:
-        obs, *_ = task.step(action)
-        heights.append(obs["object"][2])
-    assert max(heights) < rest + 0.5, f"the cube rose {max(heights) - rest:.2f} m above its resting height"
+    heights = [task.step(action)[0]["object"][2] for action in episode["actions"]]
+    return float(obs["object"][2]), np.asarray(heights)
+
+
+@pytest.mark.xfail(strict=False, reason="Lift's cube can be pressed into the table and ejected (docs/algorithms/gail-ppo.md)")
+def test_pressing_the_cube_into_the_table_does_not_launch_it():
+    rest, heights = replay_cube_ejection()
+    assert heights.max() < rest + 0.5, f"the cube rose {heights.max() - rest:.2f} m above its resting height"
