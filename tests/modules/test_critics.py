@@ -1,5 +1,7 @@
 """Critics, the critic ensemble, BCQ's perturbation actor and argmax-Q rollout policy."""
 
+import copy
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -12,7 +14,9 @@ from manipagents.modules.critics import (
     QEnsemble,
     QNetwork,
     cat_broadcast,
+    evaluation_mode,
     make_qvalue_ensemble,
+    set_training,
 )
 
 OBS = ("observation", "state")
@@ -105,6 +109,59 @@ def test_qensemble_evaluates_given_parameters_without_swapping():
     ensemble(obs, action, member=0, params=TensorDict.from_module(ensemble).detach()).sum().backward()
     assert action.grad.abs().sum() > 0
     assert all(p.grad is None for p in ensemble.parameters())
+
+
+def test_qensemble_detached_evaluation_equals_detached_parameters():
+    ensemble = make_qvalue_ensemble(SHAPES, 2, num_critics=2, hidden_dims=(8,))
+    params = TensorDict.from_module(ensemble)
+    obs, a = obs_td(torch.randn(5, 3)), torch.randn(5, 2)
+    for member in (None, 1):
+        action = a.clone().requires_grad_()
+        value = ensemble(obs, action, member=member, params=params, detached=True)
+        torch.testing.assert_close(value, ensemble(obs, a, member=member, params=params.detach()))
+        value.sum().backward()
+        assert action.grad.abs().sum() > 0
+        assert all(p.grad is None for p in ensemble.parameters())
+
+
+class _Flagged(torch.nn.Module):
+    """A module whose own ``train()`` also sets a module outside its tree."""
+
+    def __init__(self, outside):
+        super().__init__()
+        self.inner = torch.nn.Sequential(torch.nn.Linear(2, 2), torch.nn.Dropout())
+        self.__dict__["outside"] = outside
+
+    def train(self, mode=True):
+        self.outside.train(mode)
+        return super().train(mode)
+
+
+@pytest.mark.parametrize("overrides_train", [False, True])
+def test_set_training_sets_every_flag_that_train_sets(overrides_train):
+    outside = torch.nn.Dropout()
+    tree = torch.nn.Sequential(
+        torch.nn.Linear(2, 2), _Flagged(outside) if overrides_train else torch.nn.Sequential(torch.nn.Dropout())
+    )
+    reference = copy.deepcopy(tree)
+    for mode in (False, True, False):
+        set_training(tree, mode)
+        reference.train(mode)
+        assert [m.training for m in tree.modules()] == [m.training for m in reference.modules()] == [mode] * len(
+            list(tree.modules())
+        )
+        if overrides_train:
+            assert outside.training is mode
+
+
+def test_evaluation_mode_restores_each_module_and_reaches_the_ensemble_computation():
+    ensemble = make_qvalue_ensemble(SHAPES, 2, num_critics=2, hidden_dims=(8,))
+    other = torch.nn.Dropout().eval()
+    with evaluation_mode(ensemble, other, None):
+        assert not any(m.training for m in ensemble.modules())
+        assert not any(m.training for m in ensemble._base.modules())
+    assert all(m.training for m in ensemble.modules()) and all(m.training for m in ensemble._base.modules())
+    assert not other.training
 
 
 def test_perturbation_actor_known_value_and_clamp():

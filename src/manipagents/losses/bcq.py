@@ -159,7 +159,7 @@ class BCQLoss(LossModule):
         """`loss_action_sampler` and its diagnostics."""
         action = self._get(tensordict, self.tensor_keys.action)
         if isinstance(self.action_sampler, VAE):
-            terms = self.action_sampler.loss_terms(action, tensordict).apply(torch.mean, batch_size=[])
+            terms = {key: value.mean() for key, value in self.action_sampler.loss_terms(action, tensordict).items()}
             loss = terms["reconstruction_loss"] + self.kl_weight * terms["kl_loss"]
             return loss, {key: value.detach() for key, value in terms.items()}
         return -self.action_sampler.log_prob(tensordict, action).mean(), {}
@@ -197,8 +197,8 @@ class BCQLoss(LossModule):
         with torch.no_grad(), evaluation_mode(self.action_sampler):
             sampled = self.action_sampler.sample(tensordict, 1).squeeze(-2)
         perturbed = self.actor_network(tensordict, sampled)
-        detached = self.qvalue_network_params.detach()
-        return -self.qvalue_network(tensordict, perturbed, member=0, params=detached).mean()
+        q = self.qvalue_network(tensordict, perturbed, member=0, params=self.qvalue_network_params, detached=True)
+        return -q.mean()
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:
         loss_sampler, sampler_info = self.action_sampler_loss(tensordict)

@@ -262,8 +262,8 @@ class CQLLoss(LossModule):
         if self.training and self.bc_start_steps > 0 and self.num_updates < self.bc_start_steps:
             baseline = current.log_prob(self._get(tensordict, self.tensor_keys.action))
         else:
-            detached = self.qvalue_network_params.detach()
-            baseline = self.qvalue_network(tensordict, sampled, params=detached).min(0).values.squeeze(-1)
+            q = self.qvalue_network(tensordict, sampled, params=self.qvalue_network_params, detached=True)
+            baseline = q.min(0).values.squeeze(-1)
         return (alpha * log_prob - baseline).mean(), log_prob
 
     def alpha_loss(self, log_prob: torch.Tensor, action_dim: int) -> torch.Tensor:

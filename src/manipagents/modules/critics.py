@@ -47,6 +47,7 @@ __all__ = [
     "cat_broadcast",
     "evaluation_mode",
     "make_qvalue_ensemble",
+    "set_training",
 ]
 
 
@@ -76,12 +77,24 @@ def evaluation_mode(*modules: nn.Module | None) -> Iterator[None]:
     present = [m for m in modules if m is not None]
     previous = [m.training for m in present]
     for module in present:
-        module.eval()
+        set_training(module, False)
     try:
         yield
     finally:
         for module, mode in zip(present, previous):
-            module.train(mode)
+            set_training(module, mode)
+
+
+def set_training(module: nn.Module, mode: bool) -> None:
+    """`module.train(mode)`, setting each submodule's flag directly where no module of the
+    tree overrides `train()` (about 5 us a module less than the recursive call, which a
+    loss pays for every network it runs in eval mode, every step)."""
+    tree = list(module.modules())
+    if any(type(m).train is not nn.Module.train for m in tree):
+        module.train(mode)
+        return
+    for m in tree:
+        m.__dict__["training"] = mode
 
 
 class QNetwork(nn.Module):
@@ -173,7 +186,7 @@ class QEnsemble(nn.Module):
             self._slots[key] = (slots, key[-1], slots[key[-1]])
 
     def train(self, mode: bool = True) -> QEnsemble:
-        self._base.train(mode)
+        set_training(self._base, mode)
         return super().train(mode)
 
     def forward(
@@ -182,17 +195,21 @@ class QEnsemble(nn.Module):
         action: torch.Tensor,
         member: int | None = None,
         params: TensorDictBase | None = None,
+        detached: bool = False,
     ) -> torch.Tensor:
         """Critic values `[N, *B, *S, 1]` (`[*B, *S, 1]` for one `member`).
 
         `params` evaluates other values of the stacked entries: the
-        `TensorDict.from_module(ensemble)` layout a loss keeps (its target or detached
-        `qvalue_network_params`), without swapping them into the module.
+        `TensorDict.from_module(ensemble)` layout a loss keeps (its target or
+        `qvalue_network_params`), without swapping them into the module. `detached=True`
+        evaluates them detached (no gradient reaches the critics, as for an actor loss
+        that reads them), the same as passing `params.detach()` without building that
+        TensorDict.
         """
         # Each critic runs the computation module on views of the stacked entries:
         # what `params[i].to_module(base)` does, without its per-call bookkeeping.
         stacked = self.params if params is None else params.get("params")
-        items = [(self._slots[key], value) for key, value in stacked.items(True, True)]
+        items = [(self._slots[key], value.detach() if detached else value) for key, value in stacked.items(True, True)]
         if member is None:  # one unbind per entry: its backward stacks the members' gradients in one copy
             members = list(zip(*(value.unbind(0) for _, value in items)))
         else:

@@ -203,7 +203,9 @@ class ObservationEncoder(nn.Module):
         features = []
         for key, value in zip(self.low_dim_keys, obs):
             lead = self._check(key, value)
-            features.append(value.reshape(*lead, -1).to(torch.float32))
+            if value.ndim != len(lead) + 1:
+                value = value.reshape(*lead, -1)
+            features.append(value if value.dtype == torch.float32 else value.to(torch.float32))
         for key, value, core in zip(self.image_keys, obs[len(self.low_dim_keys) :], self.image_cores):
             lead = self._check(key, value)
             images = value.reshape(-1, *value.shape[-3:])
