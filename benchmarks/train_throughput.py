@@ -9,10 +9,12 @@ robomimic's four keys, 7-D actions), batch 100:
 
 For each model, in alternating rounds on the same torch and thread count:
 
-* ours: what :class:`~manipagents.trainers.OfflineTrainer` runs per gradient step,
-  ``trainer.optimize(buffer.sample())`` — the replay buffer over a LeRobot dataset
-  written to disk and memory-mapped, the loss module, fused Adam, PyTorch's native
-  LSTM kernels on CPU (:mod:`manipagents.trainers.cores`);
+* ours: what :class:`~manipagents.trainers.OfflineTrainer` runs per gradient step on a
+  batch, ``trainer.optimize(batch)`` — the loss module, fused Adam, PyTorch's native LSTM
+  kernels on CPU (:mod:`manipagents.trainers.cores`) — on a batch sampled once, like the
+  robomimic and bare steps below;
+* ours + sampling: ``trainer.optimize(buffer.sample())``, the step with its data: the
+  replay buffer over a LeRobot dataset written to disk and memory-mapped;
 * compiled: the same with ``train.compile=true`` (loss forward and backward and the
   optimiser step through ``torch.compile``; it compiles during the warm-up, and the
   compile time is printed);
@@ -27,8 +29,8 @@ For each model, in alternating rounds on the same torch and thread count:
   :class:`manipagents.modules.LSTM`, whose CPU training passes run a layer kernel of
   their own.
 
-The data-loading share is ``buffer.sample()`` time over our step time; ``1 - bare /
-ours`` is data plus TensorDict and loss-module bookkeeping, less what our LSTM kernel
+The data-loading share is ``buffer.sample()`` time over the time of ours + sampling;
+``1 - bare / ours`` is TensorDict and loss-module bookkeeping, less what our LSTM kernel
 saves over ``nn.LSTM``. Medians over rounds are printed (wall clock, and process CPU time
 which is less sensitive to other load on the machine).
 
@@ -82,9 +84,11 @@ def write_dataset(root: Path, episodes: int = 100, length: int = 150, seed: int 
     return writer.finalize()
 
 
-def ours(source, preset: str, device: torch.device, *overrides: str) -> tuple[Callable[[], None], Callable[[], None]]:
-    """(one trainer step including sampling, one sampling call) for ``preset``; the step's
-    ``trainer`` attribute is the trainer."""
+def ours(
+    source, preset: str, device: torch.device, *overrides: str
+) -> tuple[Callable[[], None], Callable[[], None], Callable[[], None]]:
+    """(one trainer step on a batch sampled once, one step including sampling, one sampling
+    call) for ``preset``; each step's ``trainer`` attribute is the trainer."""
     from manipagents.data.replay import make_replay_buffer
     from manipagents.trainers import OfflineTrainer, apply_overrides, get_preset
     from manipagents.trainers.offline import build_parts, data_spec, observation_keys
@@ -97,9 +101,11 @@ def ours(source, preset: str, device: torch.device, *overrides: str) -> tuple[Ca
         source, parts.sample_kind, batch_size=BATCH, keys=parts.sample_keys(source), seed=0, device=device, **parts.sampler_kwargs
     )
     trainer = OfflineTrainer(config, parts, spec, train_buffer=buffer, device=device)
-    step = lambda: trainer.optimize(buffer.sample())  # noqa: E731
-    step.trainer = trainer
-    return step, buffer.sample
+    batch = buffer.sample()
+    step = lambda: trainer.optimize(batch)  # noqa: E731
+    sampled_step = lambda: trainer.optimize(buffer.sample())  # noqa: E731
+    step.trainer = sampled_step.trainer = trainer
+    return step, sampled_step, buffer.sample
 
 
 def robomimic_step(rnn: bool, device: torch.device, batch_size: int = BATCH) -> Callable[[], None]:
@@ -210,10 +216,10 @@ def report(model: str, times: dict[str, dict[str, float]]) -> list[str]:
             f"  {name:<22} {1e3 / t['wall_ms']:>9.2f} {t['wall_ms']:>9.2f} {t['cpu_ms']:>9.2f} {vs_ref:>13} "
             f"{bare['wall_ms'] / t['wall_ms']:>8.2f}x"
         )
-    step = times["ours"]
+    step, sampled = times["ours"], times["ours + sampling"]
     lines.append(
-        f"  data loading: {times['data']['wall_ms']:.3f} ms/batch = {100 * times['data']['wall_ms'] / step['wall_ms']:.1f}% "
-        f"of our step; data + bookkeeping (1 - bare/ours): {100 * (1 - bare['wall_ms'] / step['wall_ms']):.1f}% "
+        f"  data loading: {times['data']['wall_ms']:.3f} ms/batch = {100 * times['data']['wall_ms'] / sampled['wall_ms']:.1f}% "
+        f"of ours + sampling; bookkeeping (1 - bare/ours): {100 * (1 - bare['wall_ms'] / step['wall_ms']):.1f}% "
         f"(CPU time: {100 * (1 - bare['cpu_ms'] / step['cpu_ms']):.1f}%)"
     )
     return lines
@@ -223,6 +229,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--rounds", type=int, default=5)
+    parser.add_argument(
+        "--steps", type=int, help="steps per method per round (default: 10 for BC-RNN-GMM, 60 for BC-GMM); "
+        "few steps and many rounds compare the methods closer in time on a machine whose speed drifts"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     parser.add_argument("--json", type=Path, help="also write the medians to this file")
@@ -256,8 +266,8 @@ def main() -> None:
     results, lines = {}, []
     for model in args.models:
         spec = MODELS[model]
-        step, sample = ours(source, spec["preset"], device)
-        methods: dict[str, Callable[[], None]] = {"ours": step}
+        step, sampled_step, sample = ours(source, spec["preset"], device)
+        methods: dict[str, Callable[[], None]] = {"ours": step, "ours + sampling": sampled_step}
         if not args.no_compiled:
             methods["compiled"] = ours(source, spec["preset"], device, "train.compile=true")[0]
         if spec["rnn"] and bf16:
@@ -266,7 +276,7 @@ def main() -> None:
             methods["robomimic"] = robomimic_step(spec["rnn"], device)
         methods["bare"] = bare_step(spec["rnn"], device)
         methods["data"] = sample
-        results[model] = measure(methods, spec["steps"], args.rounds, device)
+        results[model] = measure(methods, args.steps or spec["steps"], args.rounds, device)
         lines += report(model, results[model])
         print("\n".join(report(model, results[model])), flush=True)
     if args.json:
