@@ -161,3 +161,17 @@ def test_relu_in_place_only_where_autograd_does_not_rebase_a_view():
     view = linear(torch.randn(4, 3, 5))  # a view of the flattened product: out of place
     activated = relu(view)
     assert activated.data_ptr() != view.data_ptr() and type(activated.grad_fn).__name__ == "ReluBackward0"
+
+
+def test_mlp_compiles_to_one_graph_on_a_graph_tensor_input():
+    """Under `torch.compile` the ReLU does not read `x.grad_fn` (Dynamo cannot trace it: on a
+    tensor with a graph of its own as input, the MLP would not compile at all)."""
+    import torch._dynamo as dynamo
+
+    from manipagents.modules.heads import make_mlp
+
+    mlp = make_mlp(5, 2, (8, 8))
+    x = torch.nn.Linear(3, 5)(torch.randn(4, 3))
+    explanation = dynamo.explain(mlp)(x)
+    assert (explanation.graph_count, explanation.graph_break_count) == (1, 0)
+    torch.testing.assert_close(torch.compile(mlp, backend="eager")(x), mlp(x))

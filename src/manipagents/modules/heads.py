@@ -45,10 +45,13 @@ class ReLU(nn.ReLU):
     graph tensor of its own; on a view (what a linear layer returns for `[B, K, D]`
     inputs) autograd would re-base the view and copy through `as_strided` in the
     backward (CQL's critics on 1024 x 31 actions took 1.25x as long), so there it
-    allocates.
+    allocates. Under `torch.compile` it is out of place: the compiler plans the
+    memory itself, and reading `x.grad_fn` would break the graph at every layer.
     """
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if torch.compiler.is_compiling():
+            return torch.relu(x)
         if not x.requires_grad or (x.grad_fn is not None and not x._is_view()):
             return torch.relu_(x)
         return torch.relu(x)
