@@ -13,6 +13,7 @@ The unimodal Gaussian policy uses TorchRL's `IndependentNormal`
 from __future__ import annotations
 
 import math
+from functools import cached_property
 
 import torch
 from torch import distributions as D
@@ -51,16 +52,25 @@ class GMM(D.MixtureSameFamily):
             )
         self.loc = loc
         self.scale = scale
-        super().__init__(
-            D.Categorical(logits=logits, validate_args=False),
-            D.Independent(D.Normal(loc, scale, validate_args=False), 1, validate_args=False),
-            validate_args=False,
-        )
+        self.logits = logits
+        # MixtureSameFamily's state, its two component distributions built on first use
+        # (a loss reads only `log_prob`: building them cost about 55 us a call on CPU)
+        self._num_component = logits.shape[-1]
+        self._event_ndims = 1
+        D.Distribution.__init__(self, batch_shape=logits.shape[:-1], event_shape=loc.shape[-1:], validate_args=False)
 
-    @property
+    @cached_property
     def log_weights(self) -> torch.Tensor:
         """`log pi_k`: normalised mixture log-weights `[..., K]`."""
-        return self.mixture_distribution.logits
+        return self.logits - self.logits.logsumexp(dim=-1, keepdim=True)
+
+    @cached_property
+    def _mixture_distribution(self) -> D.Categorical:
+        return D.Categorical(logits=self.logits, validate_args=False)
+
+    @cached_property
+    def _component_distribution(self) -> D.Independent:
+        return D.Independent(D.Normal(self.loc, self.scale, validate_args=False), 1, validate_args=False)
 
     def log_prob(self, value: torch.Tensor) -> torch.Tensor:
         z = (value.unsqueeze(-2) - self.loc) / self.scale
