@@ -178,3 +178,33 @@ def test_init_weights_starts_a_fresh_run_from_a_checkpoints_networks(tmp_path):
     scratch = train(tiny_config("bc/low_dim/ph", tmp_path, "algo.lr=0.0", "seed=5"), source=source,
                     run_dir=tmp_path / "scratch")
     assert not all(torch.equal(start[k], _params(scratch.run_dir)[k]) for k in start)
+
+
+def test_the_trainers_target_update_equals_softupdate_step():
+    """The trainer's one-call target update lerps every target of every `SoftUpdate`
+    (BCQ MG: the critics' and the perturbation actor's) as `SoftUpdate.step()` does."""
+    from torchrl.objectives import SoftUpdate
+
+    from manipagents.trainers import apply_overrides, build_algorithm, get_preset
+    from manipagents.trainers.offline import _target_updates
+
+    shapes = {("observation", "state"): (3,)}
+    config = apply_overrides(
+        get_preset("bcq/low_dim/mg"), ["algo.critic_dims=[8]", "algo.actor_dims=[8]", "algo.vae_dims=[8]", "algo.tau=0.3"]
+    )
+    parts = build_algorithm(config, DataSpec(shapes, {("observation", "state"): "float32"}, 2), None)
+    assert [type(u) for u in parts.updaters] == [SoftUpdate]
+    with torch.no_grad():
+        for p in parts.loss.parameters():
+            p.add_(torch.randn_like(p))  # the sources move away from their targets
+    targets = [getattr(parts.loss, name) for name in ("target_qvalue_network_params", "target_actor_network_params")]
+    before = [t.clone() for t in targets]
+    _target_updates(parts.updaters)()
+    ours = [t.clone() for t in targets]
+    for target, start in zip(targets, before):  # back to the start, then TorchRL's own step
+        target.update_(start)
+    parts.updaters[0].step()
+    for target, mine, start in zip(targets, ours, before):
+        assert not (mine == start).all()
+        for key, value in target.items(True, True):
+            torch.testing.assert_close(mine.get(key), value, msg=str(key))

@@ -474,16 +474,22 @@ def check_terms_are_isolated(out: TensorDictBase, groups: Sequence[OptimizerGrou
 def _target_updates(updaters: Sequence[SoftUpdate]) -> Callable[[], None]:
     """One call stepping every target updater: a `SoftUpdate` as one `torch._foreach_lerp_`
     over its target and source tensors (what its `step()` computes, without walking its
-    TensorDicts every step), any other updater through its `step()`."""
+    TensorDicts every step), any other updater through its `step()`.
+
+    A `SoftUpdate`'s pairs are its loss's `target_<name>_params` children and their
+    `<name>_params` sources, the naming TorchRL's target updaters rely on.
+    """
     lerps, others = [], []
     for updater in updaters:
         if type(updater) is not SoftUpdate:
             others.append(updater)
             continue
-        sources, targets = updater._sources, updater._targets
-        keys = list(sources.keys(True, True))
-        target_keys = [("target_" + key[0], *key[1:]) if isinstance(key, tuple) else "target_" + key for key in keys]
-        lerps.append(([targets.get(k) for k in target_keys], [sources.get(k) for k in keys], 1 - updater.eps))
+        loss = updater.loss_module
+        for name, targets in loss.named_children():
+            if name.startswith("target_") and name.endswith("_params"):
+                sources = getattr(loss, name.removeprefix("target_"))
+                keys = list(sources.keys(True, True))
+                lerps.append(([targets.get(k) for k in keys], [sources.get(k) for k in keys], 1 - updater.eps))
 
     def update() -> None:
         with torch.no_grad():
