@@ -87,8 +87,8 @@ def evaluation_mode(*modules: nn.Module | None) -> Iterator[None]:
 
 def set_training(module: nn.Module, mode: bool) -> None:
     """`module.train(mode)`, setting each submodule's flag directly where no module of the
-    tree overrides `train()` (about 5 us a module less than the recursive call, which a
-    loss pays for every network it runs in eval mode, every step)."""
+    tree overrides `train()`: without the recursive calls, whose cost a loss pays for every
+    network it runs in eval mode, every step."""
     tree = list(module.modules())
     if any(type(m).train is not nn.Module.train for m in tree):
         module.train(mode)

@@ -53,8 +53,8 @@ class GMM(D.MixtureSameFamily):
         self.loc = loc
         self.scale = scale
         self.logits = logits
-        # MixtureSameFamily's state, its two component distributions built on first use
-        # (a loss reads only `log_prob`: building them cost about 55 us a call on CPU)
+        # MixtureSameFamily's state; its two component distributions are built on first use
+        # (a loss reads only `log_prob`, which needs neither)
         self._num_component = logits.shape[-1]
         self._event_ndims = 1
         D.Distribution.__init__(self, batch_shape=logits.shape[:-1], event_shape=loc.shape[-1:], validate_args=False)
