@@ -484,12 +484,14 @@ def _target_updates(updaters: Sequence[SoftUpdate]) -> Callable[[], None]:
         if type(updater) is not SoftUpdate:
             others.append(updater)
             continue
-        loss = updater.loss_module
+        loss, target_tensors, source_tensors = updater.loss_module, [], []
         for name, targets in loss.named_children():
             if name.startswith("target_") and name.endswith("_params"):
                 sources = getattr(loss, name.removeprefix("target_"))
-                keys = list(sources.keys(True, True))
-                lerps.append(([targets.get(k) for k in keys], [sources.get(k) for k in keys], 1 - updater.eps))
+                for key in sources.keys(True, True):
+                    target_tensors.append(targets.get(key))
+                    source_tensors.append(sources.get(key))
+        lerps.append((target_tensors, source_tensors, 1 - updater.eps))
 
     def update() -> None:
         with torch.no_grad():
