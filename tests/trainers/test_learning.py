@@ -4,9 +4,10 @@ from 30 demonstrations, each against a control that must fail.
 
 Every offline rollout test scores its final weights with 50 rollouts from fixed initial
 states (`lift_learning.success_rate`), never the best of a few evaluations; the GAIL + PPO
-tests score the final weights' gripper-to-cube distance over 20 full episodes. The `*_scores` and
-`*_gaps` functions take the seed, so `docs/scripts/learning_test_seeds.py` repeats the
-same runs over seeds and float paths off CI (its records: `docs/results/learning_tests.jsonl`).
+tests score the final weights' share of frames with the gripper within 10 cm of the cube over
+20 full episodes. The `*_scores` and `*_gaps` functions take the seed, so
+`docs/scripts/learning_test_seeds.py` repeats the same runs over seeds and float paths off CI
+(its records: `docs/results/learning_tests.jsonl`).
 """
 
 from __future__ import annotations
@@ -212,12 +213,17 @@ def test_bcq_value_ranking_learns_lift_from_machine_generated_data(lift_mg, tmp_
 # A CI budget of the gail_ppo/low_dim/lift preset: 65,536 env frames (Zhu et al. train for
 # millions), clipped PPO with GAE over 16 envs x 32 steps, a feed-forward core (the LSTM
 # learns the same at twice the time per frame) and 50 updates per batch at 3e-4. At this
-# budget neither variant lifts the cube reliably from random initial states
-# (docs/algorithms/gail-ppo.md); what separates them is the first stage: the GAIL reward,
-# read from the object features (cube pose, gripper-to-cube displacement), draws the
-# gripper to the cube and keeps it there as in the demonstrations, while RL only on the
-# staged reward learns from the curriculum's demonstration states but, from a random
-# initial state, moves the gripper away from the cube.
+# budget neither variant lifts the cube reliably (docs/algorithms/gail-ppo.md); what
+# separates them is the first stage. The test isolates the hybrid reward, the one thing
+# `lam` changes: both variants train from the task's random initial states (no
+# demonstration curriculum, which lets RL only learn near the cube from demonstration
+# states and blurs the comparison at this budget), and the discriminator reads App. C's
+# feature for block lifting, the gripper-to-cube displacement (entries 7-9 of Lift's
+# `object` vector), standardised with a 10 cm floor on its std, so that its logit still
+# changes with the distance tens of centimetres away from the demonstrations. The staged
+# reward pays nothing until the gripper is within 3 cm of the cube, which random
+# exploration seldom finds; the GAIL reward draws the gripper to the cube and keeps it
+# there, as in the demonstrations.
 GAIL_PPO_BUDGET = [
     "algo.total_frames=65536",
     "algo.num_envs=16",
@@ -227,6 +233,9 @@ GAIL_PPO_BUDGET = [
     "algo.lstm_hidden=null",
     "algo.policy_lr=3e-4",
     "algo.ppo_updates=50",
+    "algo.curriculum=false",
+    "algo.discriminator_feature_dims=[7,8,9]",
+    "algo.discriminator_scale_floor=0.1",
     "eval.every_epochs=0",
     "eval.terminate_on_success=false",
     "train.num_threads=1",
@@ -235,11 +244,11 @@ GAIL_PPO_ROLLOUTS = 20
 
 
 def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict[str, float]:
-    """Mean staged task return (App. C: reach 0.125, lift 1.0 per step) and gripper-to-cube distance
-    (m) of the final weights over `rollouts` full-length episodes from Lift's random initial states
-    (mean action), and the share reaching each stage; for the
-    records also the mean closest approach, the first and last frames' distance and the share
-    of frames within 10 cm."""
+    """The share of frames with the gripper within 10 cm of the cube (`near`, what the tests score)
+    of the final weights over `rollouts` full-length episodes from Lift's random initial states
+    (mean action); for the records also the mean staged task return (App. C: reach 0.125, lift
+    1.0 per step), the mean gripper-to-cube distance (m), its mean closest approach, the first and
+    last frames' distance, and the share of episodes reaching each stage."""
     from torchrl.envs.utils import ExplorationType, set_exploration_type
 
     from manipagents.trainers import load_policy
@@ -271,18 +280,17 @@ def gripper_to_cube(run_dir: Path, *, rollouts: int = GAIL_PPO_ROLLOUTS) -> dict
 
 def gail_ppo_run(dataset: Path, out: Path, seed: int, lam: float, *overrides: str) -> dict[str, float]:
     """One `GAIL_PPO_BUDGET` run of `gail_ppo/low_dim/lift` with weight `lam` of the GAIL reward:
-    its final weights' gripper-to-cube distance and stage rates."""
+    its final weights' scores (`gripper_to_cube`)."""
     from manipagents.trainers.online import train_online
 
     config = lift_config(dataset, out, "gail_ppo/low_dim/lift", [*GAIL_PPO_BUDGET, f"algo.lam={lam}", *overrides], seed=seed)
-    assert config.algo.curriculum and config.algo.discriminator_keys == ("observation.object",)
+    assert config.algo.discriminator_keys == ("observation.object",)  # the object-centric mask
     return gripper_to_cube(train_online(config).run_dir)
 
 
 def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0, *overrides: str) -> dict[str, dict[str, float]]:
     """The full model (hybrid reward, lam 0.5) and RL only (lam 0) on Lift from 30 demonstrations
-    (with `overrides` on top of the test's budget): the gripper-to-cube distance and stage rates
-    of each one's final weights."""
+    (with `overrides` on top of the test's budget): each one's final weights' scores."""
     return {name: gail_ppo_run(dataset, out / name, seed, lam, *overrides) for name, lam in (("full", 0.5), ("rl_only", 0.0))}
 
 
@@ -291,27 +299,23 @@ def lift_gail_ppo(lift_ph_30, tmp_path_factory) -> dict[str, dict[str, float]]:
     return gail_ppo_scores(lift_ph_30, tmp_path_factory.mktemp("gail_ppo"))
 
 
-# The claim does not hold on every random stream: on one machine seeds 0-7 and 11 pass and 8, 9
-# and 10 fail (docs/results/gail_ppo_learning_test_seeds.jsonl); on another, whose rounding puts
-# the runs on other streams, 1 of seeds 0 and 12-17 passes
-# (docs/results/gail_ppo_learning_test_second_machine.jsonl). Until a setting holds on every
-# stream, both tests run and report, but do not gate the suite (docs/algorithms/gail-ppo.md).
-GAIL_PPO_NOT_ON_EVERY_STREAM = pytest.mark.xfail(
-    strict=False, reason="GAIL + PPO beats RL only by the 0.6 bar on some random streams only (docs/algorithms/gail-ppo.md)"
-)
+# The share of frames within 10 cm of the cube, not the mean distance: a policy that presses
+# on the cube sometimes launches it off the table (tests/envs/test_tasks.py, the cube-ejection
+# replay), and one such flight moves the mean by metres while it moves the share by at most
+# one episode's frames. Checked over seeds and float paths:
+# docs/results/gail_ppo_learning_test_hybrid_reward.jsonl (docs/algorithms/gail-ppo.md).
+GAIL_PPO_NEAR_MARGIN = 0.1
 
 
 @pytest.mark.slow
-@GAIL_PPO_NOT_ON_EVERY_STREAM
-def test_the_hybrid_reward_draws_the_gripper_to_the_cube_where_rl_only_drifts_away(lift_gail_ppo):
-    full, rl_only = lift_gail_ppo["full"]["distance"], lift_gail_ppo["rl_only"]["distance"]
-    assert full <= 0.6 * rl_only, lift_gail_ppo
+def test_the_hybrid_reward_keeps_the_gripper_at_the_cube_where_rl_only_does_not(lift_gail_ppo):
+    full, rl_only = lift_gail_ppo["full"]["near"], lift_gail_ppo["rl_only"]["near"]
+    assert full >= rl_only + GAIL_PPO_NEAR_MARGIN, lift_gail_ppo
 
 
 @pytest.mark.slow
 @pytest.mark.timeout(1200)
-@GAIL_PPO_NOT_ON_EVERY_STREAM
 def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_gail_ppo, lift_ph_30, ray_instance, tmp_path):
     # the same 16 envs, stepped by two Ray workers of 8 instead of one local collector
     two = gail_ppo_run(lift_ph_30, tmp_path, 0, 0.5, "collector.backend=ray", "collector.num_workers=2")
-    assert two["distance"] <= 0.6 * lift_gail_ppo["rl_only"]["distance"], (two, lift_gail_ppo)
+    assert two["near"] >= lift_gail_ppo["rl_only"]["near"] + GAIL_PPO_NEAR_MARGIN, (two, lift_gail_ppo)
