@@ -31,7 +31,10 @@ training episodes in the online preset) and resets between them, through its own
 (``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL), so that every
 row does the same work, resets included. Rows run in alternating rounds; wall-clock and
 process-CPU rates are both reported (on a shared machine the CPU-time ratio is the
-steadier one).
+steadier one). Within a round each TorchRL row runs back to back with its matched
+gymnasium row, in alternating order, and the "paired" column is the median over rounds of
+those pairs' CPU ratios: a machine whose speed drifts within a run moves the per-row
+medians apart, but seldom changes speed between two adjacent timings.
 """
 
 from __future__ import annotations
@@ -246,26 +249,42 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
         env = wrapped(_physics_free(ManipulationTorchEnv("Lift", num_envs=n, **task)))
         rows[floors[n or 1]] = _torchrl_runner(env, steps)
 
+    # Each round times every row; a TorchRL row runs back to back with its matched gymnasium row
+    # (in alternating order), and their CPU ratio is one paired sample: the machine's speed drifts
+    # within a run by more than the two APIs differ, but seldom between two adjacent timings.
     samples: dict[str, list[tuple[float, float]]] = {name: [] for name in rows}
-    for _ in range(repeats):
+    paired: dict[str, list[float]] = {name: [] for name in matched}
+    for round_ in range(repeats):
         for name, (run, n_steps) in rows.items():
-            samples[name].append(_rates(run, n_steps))
+            if name not in matched and name not in matched.values():
+                samples[name].append(_rates(run, n_steps))
+        for name, anchor_name in matched.items():
+            order = (anchor_name, name) if round_ % 2 == 0 else (name, anchor_name)
+            timed = {}
+            for row in order:
+                run, n_steps = rows[row]
+                timed[row] = _rates(run, n_steps)
+                samples[row].append(timed[row])
+            paired[name].append(timed[name][1] / timed[anchor_name][1])
     results = {
         name: {"wall": statistics.median(w for w, _ in v), "cpu": statistics.median(c for _, c in v)}
         for name, v in samples.items()
     }
     anchor = results["gymnasium, 1 env"]
     print(f"\n{'TorchRL path vs gymnasium (Lift low-dim)':52s} {'steps/s':>9s} {'ratio':>6s} "
-          f"{'CPU steps/s':>12s} {'ratio':>6s} {'matched':>8s}")
+          f"{'CPU steps/s':>12s} {'ratio':>6s} {'matched':>8s} {'paired':>7s}")
     for name, r in results.items():
         r["ratio_wall"], r["ratio_cpu"] = r["wall"] / anchor["wall"], r["cpu"] / anchor["cpu"]
         line = f"{name:52s} {r['wall']:9.1f} {r['ratio_wall']:6.2f} {r['cpu']:12.1f} {r['ratio_cpu']:6.2f}"
         if name in matched:
             r["ratio_matched_cpu"] = r["cpu"] / results[matched[name]]["cpu"]
-            line += f" {r['ratio_matched_cpu']:8.2f}"
+            r["ratio_paired_cpu"] = statistics.median(paired[name])
+            r["ratio_paired_cpu_range"] = [min(paired[name]), max(paired[name])]
+            line += f" {r['ratio_matched_cpu']:8.2f} {r['ratio_paired_cpu']:7.2f}"
         print(line)
     print("ratios: steps/s over the gymnasium loop of one env; matched: CPU steps/s over the gymnasium row "
-          "stepping as many envs (1 env, or SyncVectorEnv of N)")
+          "stepping as many envs (1 env, or SyncVectorEnv of N); paired: median over rounds of the same CPU "
+          "ratio timed back to back")
     gym_time = 1.0 / anchor["cpu"]
     for n, name in floors.items():
         floor_time = 1.0 / results[name]["cpu"]
