@@ -163,6 +163,27 @@ def test_building_a_collector_leaves_the_runs_random_stream_where_it_was(demos):
     assert torch.equal(torch.get_rng_state(), state)
 
 
+@pytest.mark.parametrize("backend", SLOW_BACKENDS)
+def test_remote_workers_sample_the_same_exploration_noise_every_run(backend, demos, request):
+    # the policy samples from each worker process's own torch generator, seeded by make_collector
+    if backend == "ray":
+        request.getfixturevalue("ray_instance")
+    config = _config(backend)
+
+    def noise():
+        parts = _parts(config, demos)
+        collector = _collector(config, parts, make_curriculum(config, demos), 2)
+        try:
+            batches = list(collected_batches(collector, config))
+        finally:
+            collector.shutdown()
+        return torch.stack([(b["action"] - b["loc"]) / b["scale"] for b in batches])  # [batch, env, step, action]
+
+    first, second = noise(), noise()
+    torch.testing.assert_close(first, second, rtol=0, atol=0)
+    assert not torch.allclose(first[:, 0], first[:, 1])  # the control: the two workers draw different noise
+
+
 # --------------------------------------------------------------------------- dead workers
 
 

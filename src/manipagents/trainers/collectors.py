@@ -14,7 +14,11 @@ synchronously: the workers step the policy the learner last pushed, and the lear
 post-processing (the hybrid reward, with the learner's discriminator) scores the
 gathered batch in the learner's process. Worker `w`'s envs are seeded with the seeds a
 single batched env of all `num_envs` envs would give its rows, so the workers never
-share a seed. Policy weights reach the workers through the collector's own
+share a seed. The policy samples its actions from torch's global generator: the
+learner's (seeded by the trainer) on the local backend, each worker process's own on the
+others, where the worker seeds its generators (torch, numpy, python) from its envs' seed
+before it builds them, so that a run's exploration noise is the same every time it runs
+with the same seed. Policy weights reach the workers through the collector's own
 `update_policy_weights_()` (shared module, pipes or Ray's object store), and every frame
 carries the number of pushes its worker had received when it acted
 (`("next", "policy_version")`, TorchRL's `track_policy_version`).
@@ -37,6 +41,7 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.envs import EnvBase
 
 from .config import CollectorConfig, ConfigError, TrainConfig
+from .run_setup import derive_seed, seed_everything
 
 __all__ = [
     "CollectorWorkerError",
@@ -165,11 +170,12 @@ def make_collector(
         ImportError: `backend="ray"` without Ray installed (with the install command).
     """
     workers, per_worker = worker_layout(config)
-    factories = [functools.partial(env_factory, seed=s, num_envs=per_worker) for s in worker_seeds(seed, workers, per_worker)]
+    backend = config.collector.backend
+    build = env_factory if backend == "local" else functools.partial(_seeded_worker_env, env_factory)
+    factories = [functools.partial(build, seed=s, num_envs=per_worker) for s in worker_seeds(seed, workers, per_worker)]
     frames = config.algo.frames_per_batch
     gather = GatherWorkers(postproc)
     common = {"frames_per_batch": frames, "total_frames": total_frames, "postproc": gather, "split_trajs": False}
-    backend = config.collector.backend
     if backend == "ray":
         collector = _ray_collector(config.collector, factories, policy, common)
     else:
@@ -181,6 +187,18 @@ def make_collector(
             collector = kind(envs, policy, use_buffers=True, track_policy_version=True, **common)
     collector.update_policy_weights_()
     return collector
+
+
+def _seeded_worker_env(env_factory: Callable[..., EnvBase], *, seed: int, num_envs: int) -> EnvBase:
+    """A worker process's envs, built after seeding the process's generators from their seed.
+
+    The worker's policy samples its exploration noise from its own process's torch generator,
+    which otherwise starts from fresh entropy (Ray) or from whatever state the process began
+    with: seeded here, before the collector first runs the policy, a run's noise is the same
+    every time, and differs between workers as their env seeds do.
+    """
+    seed_everything(derive_seed(seed, 1))
+    return env_factory(seed=seed, num_envs=num_envs)
 
 
 def _require_ray():
