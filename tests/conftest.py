@@ -27,7 +27,7 @@ def pytest_collection_modifyitems(config, items):
     A test module is one group, so its module-scoped fixtures (datasets, trained runs, a Ray
     instance) are built once, on one worker. The learning tests, most of the suite's time, are a
     group each (the GAIL + PPO tests one together: they share a trained pair) and come first, the
-    longest (GAIL + PPO, three runs) first of all, so that the workers finish together instead of
+    longest (GAIL + PPO, six runs) first of all, so that the workers finish together instead of
     one of them ending alone on a long group.
     """
     order = {}
@@ -36,7 +36,7 @@ def pytest_collection_modifyitems(config, items):
         if path != LEARNING_TESTS:
             group, order[item.nodeid] = path, 2
         elif "lift_gail_ppo" in item.fixturenames:
-            group, order[item.nodeid] = f"{path}::gail_ppo", 0  # the longest group: three runs
+            group, order[item.nodeid] = f"{path}::gail_ppo", 0  # the longest group: six runs
         else:
             group, order[item.nodeid] = item.nodeid, 1
         item.add_marker(pytest.mark.xdist_group(group))

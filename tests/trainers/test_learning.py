@@ -294,28 +294,42 @@ def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0, *overrides: str) ->
     return {name: gail_ppo_run(dataset, out / name, seed, lam, *overrides) for name, lam in (("full", 0.5), ("rl_only", 0.0))}
 
 
+#: the test's seeds: it compares the two variants' mean over both runs, as the BCQ test does
+GAIL_PPO_SEEDS = (0, 1)
+
+
 @pytest.fixture(scope="module")
-def lift_gail_ppo(lift_ph_30, tmp_path_factory) -> dict[str, dict[str, float]]:
-    return gail_ppo_scores(lift_ph_30, tmp_path_factory.mktemp("gail_ppo"))
+def lift_gail_ppo(lift_ph_30, tmp_path_factory) -> list[dict[str, dict[str, float]]]:
+    out = tmp_path_factory.mktemp("gail_ppo")
+    return [gail_ppo_scores(lift_ph_30, out / f"s{seed}", seed) for seed in GAIL_PPO_SEEDS]
+
+
+def mean_near(runs: list[dict[str, float]]) -> float:
+    """The mean over `runs` of the share of frames with the gripper within 10 cm of the cube."""
+    return sum(run["near"] for run in runs) / len(runs)
 
 
 # The share of frames within 10 cm of the cube, not the mean distance: a policy that presses
 # on the cube sometimes launches it off the table (tests/envs/test_tasks.py, the cube-ejection
 # replay), and one such flight moves the mean by metres while it moves the share by at most
-# one episode's frames. Checked over seeds and float paths:
+# one episode's frames. Checked over seeds and float paths (every single seed clears the margin,
+# the smallest by 0.150; the mean of two consecutive seeds by 0.202):
 # docs/results/gail_ppo_learning_test_hybrid_reward.jsonl (docs/algorithms/gail-ppo.md).
 GAIL_PPO_NEAR_MARGIN = 0.1
 
 
 @pytest.mark.slow
 def test_the_hybrid_reward_keeps_the_gripper_at_the_cube_where_rl_only_does_not(lift_gail_ppo):
-    full, rl_only = lift_gail_ppo["full"]["near"], lift_gail_ppo["rl_only"]["near"]
+    full = mean_near([runs["full"] for runs in lift_gail_ppo])
+    rl_only = mean_near([runs["rl_only"] for runs in lift_gail_ppo])
     assert full >= rl_only + GAIL_PPO_NEAR_MARGIN, lift_gail_ppo
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1200)
+@pytest.mark.timeout(1800)
 def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_gail_ppo, lift_ph_30, ray_instance, tmp_path):
     # the same 16 envs, stepped by two Ray workers of 8 instead of one local collector
-    two = gail_ppo_run(lift_ph_30, tmp_path, 0, 0.5, "collector.backend=ray", "collector.num_workers=2")
-    assert two["near"] >= lift_gail_ppo["rl_only"]["near"] + GAIL_PPO_NEAR_MARGIN, (two, lift_gail_ppo)
+    two = [gail_ppo_run(lift_ph_30, tmp_path / f"s{seed}", seed, 0.5, "collector.backend=ray", "collector.num_workers=2")
+           for seed in GAIL_PPO_SEEDS]
+    rl_only = mean_near([runs["rl_only"] for runs in lift_gail_ppo])
+    assert mean_near(two) >= rl_only + GAIL_PPO_NEAR_MARGIN, (two, lift_gail_ppo)
