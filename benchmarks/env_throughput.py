@@ -16,17 +16,17 @@ Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasp
 one 84x84 camera with ``--robosuite-camera``). Ratios are printed against robosuite and
 dm_control.
 
-The TorchRL section times ``env.rollout(n, policy)`` (the policy replays pre-drawn random
-actions, as the gymnasium loop does) and a ``Collector`` batch (the path of online training,
-uniform random actions) for ``make_env``
+The TorchRL section times ``env.rollout(n, policy)`` and a ``Collector`` batch (the path of
+online training, built with the online trainer's options), both with a policy that replays
+pre-drawn random actions as the gymnasium loop does, for ``make_env``
 with 1 and 8 envs and the batched ``ManipulationTorchEnv(num_envs=N)`` under the same
 ``StepCounter`` + ``InitTracker`` wrapping, against our gymnasium API: one env in a plain
 loop, and ``gymnasium.vector.SyncVectorEnv`` of as many envs as each TorchRL row steps (the
 "matched" ratio: the same physics work, so only the API differs; stepping N MuJoCo models
 in turn is itself slower per step than one, through either API). The "floor" rows run the
-same envs with tasks that return a cached step instead of stepping MuJoCo: the cost of
-TorchRL's per-step work plus our wrapper, which bounds the ratio at
-``t_gym / (t_gym + t_floor)``. Every row steps episodes of ``EPISODE`` steps (Lift's
+same envs with tasks that return a cached step instead of stepping MuJoCo, through
+``env.rollout`` and through the ``Collector``: the cost of TorchRL's per-step work plus our
+wrapper, which bounds the ratio at about ``t_gym / (t_gym + t_floor)``. Every row steps episodes of ``EPISODE`` steps (Lift's
 training episodes in the online preset) and resets between them, through its own API
 (``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL), so that every
 row does the same work, resets included. Rows run in alternating rounds; wall-clock and
@@ -186,17 +186,34 @@ def _torchrl_runner(env, steps: int):
     return run, batch_steps * num_envs
 
 
+class _ReplayPolicy:
+    """A policy that sets pre-drawn actions in turn, as the gymnasium loop steps them."""
+
+    def __init__(self, actions) -> None:
+        self.actions, self.t = actions, 0
+
+    def __call__(self, tensordict):
+        tensordict.set("action", self.actions[self.t % len(self.actions)])
+        self.t += 1
+        return tensordict
+
+
 def _collector_runner(env, steps: int):
-    """A timed batch of ``steps`` env frames from a TorchRL ``Collector`` (preallocated buffers, as the
-    online trainer collects) whose policy draws uniform random actions."""
+    """A timed batch of ``steps`` env frames from a TorchRL ``Collector`` built as the online trainer
+    builds its local one (``LOCAL_COLLECTOR_OPTIONS``: preallocated buffers, CPU, policy versions),
+    whose policy replays pre-drawn random actions."""
+    import torch
     from torchrl.collectors import Collector
-    from torchrl.envs.utils import RandomPolicy
+
+    from manipagents.trainers.collectors import LOCAL_COLLECTOR_OPTIONS
 
     num_envs = _num_envs(env)
     frames = steps // num_envs * num_envs
+    actions = torch.rand(frames // num_envs, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
     env.set_seed(0)
-    collector = Collector(env, RandomPolicy(env.action_spec), frames_per_batch=frames, total_frames=-1,
-                          use_buffers=True, split_trajs=False)
+    # the replaying policy has no parameters to find the device of: trusted to act on the CPU
+    collector = Collector(env, _ReplayPolicy(actions), frames_per_batch=frames, total_frames=-1, split_trajs=False,
+                          trust_policy=True, **LOCAL_COLLECTOR_OPTIONS)
     batches = iter(collector)
     next(batches)  # warm-up: the first reset and the buffers
     return lambda: next(batches), frames
@@ -243,11 +260,15 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
         env = wrapped(ManipulationTorchEnv("Lift", num_envs=n, **task))
         name = f"TorchRL Collector, ManipulationTorchEnv(num_envs={n})"
         rows[name], matched[name] = _collector_runner(env, steps), gym_vector(n)
-    floors = {}
+    floors, collector_floors = {}, {}
     for n in [None, *batch_sizes]:
         floors[n or 1] = f"floor: same, physics-free, {n or 1} env{'s' if n else ''}"
         env = wrapped(_physics_free(ManipulationTorchEnv("Lift", num_envs=n, **task)))
         rows[floors[n or 1]] = _torchrl_runner(env, steps)
+    for n in batch_sizes:
+        collector_floors[n] = f"floor: Collector, physics-free, {n} envs"
+        env = wrapped(_physics_free(ManipulationTorchEnv("Lift", num_envs=n, **task)))
+        rows[collector_floors[n]] = _collector_runner(env, steps)
 
     # Each round times every row; a TorchRL row runs back to back with its matched gymnasium row
     # (in alternating order), and their CPU ratio is one paired sample: the machine's speed drifts
@@ -286,10 +307,11 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
           "stepping as many envs (1 env, or SyncVectorEnv of N); paired: median over rounds of the same CPU "
           "ratio timed back to back")
     gym_time = 1.0 / anchor["cpu"]
-    for n, name in floors.items():
-        floor_time = 1.0 / results[name]["cpu"]
-        print(f"best ratio the wrapper's per-step work allows with {n:2d} env{'s' if n > 1 else ' '}: "
-              f"{gym_time / (gym_time + floor_time):.2f} (t_gym / (t_gym + t_floor), CPU time)")
+    for what, named in (("wrapper's", floors), ("Collector's", collector_floors)):
+        for n, name in named.items():
+            floor_time = 1.0 / results[name]["cpu"]
+            print(f"best ratio the {what} per-step work allows with {n:2d} env{'s' if n > 1 else ' '}: "
+                  f"{gym_time / (gym_time + floor_time):.2f} (t_gym / (t_gym + t_floor), CPU time)")
     return results
 
 

@@ -111,6 +111,14 @@ def test_frames_arrive_from_every_worker_each_with_its_own_seeds(run):
     assert not torch.equal(expected[0], expected[1])  # the control: the two workers' envs differ
 
 
+def test_batches_collected_on_this_machine_are_bound_to_the_cpu(run):
+    # a collector given no device keeps its carried step data without one, casting every leaf at every step
+    # (Ray's gathered batches lose the device in transit, whatever the workers' collectors hold)
+    config, _, _, batches, _ = run
+    expected = None if config.collector.backend == "ray" else torch.device("cpu")
+    assert {batch.device for batch in batches} == {expected}
+
+
 def test_frames_carry_the_version_of_the_weights_the_learner_pushed(run):
     _, _, _, batches, _ = run
     for i, batch in enumerate(batches):

@@ -74,8 +74,8 @@ class ManipulationTorchEnv(EnvBase):
     only the tasks it marks.
 
     Every step writes the outputs of all tasks into preallocated arrays and wraps copies
-    of them in TensorDicts built level by level (no nested dict conversion, one tensor per
-    key rather than one per task or per scalar, already on the env's device).
+    of them in one TensorDict, built without per-leaf checks (one tensor per key rather
+    than one per task or per scalar, already on the env's device).
 
     Examples:
         >>> from torchrl.envs.utils import check_env_specs
@@ -196,20 +196,21 @@ class ManipulationTorchEnv(EnvBase):
     def _emit(
         self, terminated: np.ndarray, truncated: np.ndarray, reward: np.ndarray | None = None
     ) -> TensorDictBase:
-        """One TensorDict holding copies of the output arrays (built level by level)."""
-        b, cpu = self.batch_size, _CPU
+        """One TensorDict holding copies of the output arrays.
+
+        Built with `TensorDict._new_unsafe`, which skips the per-leaf checks of the public
+        constructor: every leaf is a fresh tensor of this env's batch size, made here.
+        """
 
         def tensor(array: np.ndarray) -> torch.Tensor:
             return torch.from_numpy(array.copy())
 
+        observation: dict[str, Any] = {leaf: tensor(self._obs[name]) for leaf, name in self._groups[()]}
         images = self._groups.get(("images",))
-        observation = {leaf: tensor(self._obs[name]) for leaf, name in self._groups[()]}
         if images:
-            observation["images"] = TensorDict(
-                {leaf: tensor(self._obs[name]) for leaf, name in images}, batch_size=b, device=cpu
-            )
+            observation["images"] = {leaf: tensor(self._obs[name]) for leaf, name in images}
         out = {
-            "observation": TensorDict(observation, batch_size=b, device=cpu),
+            "observation": observation,
             "state": tensor(self._state),
             "success": tensor(self._success),
             "stage": tensor(self._stage),
@@ -221,8 +222,8 @@ class ManipulationTorchEnv(EnvBase):
             out["reward"] = tensor(reward)
         # a TensorDict without a device would be cast leaf by leaf when EnvBase.step
         # nests it under "next" of the (device-bound) input
-        td = TensorDict(out, batch_size=b, device=cpu)
-        return td if self.device == cpu else td.to(self.device)
+        td = TensorDict._new_unsafe(out, batch_size=self.batch_size, device=_CPU)
+        return td if self.device == _CPU else td.to(self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         actions = tensordict.get("action").detach().cpu().numpy()

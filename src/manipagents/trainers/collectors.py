@@ -55,6 +55,15 @@ __all__ = [
 
 #: where collected frames carry the policy version their worker acted with
 POLICY_VERSION_KEY = ("next", "policy_version")
+#: every backend's collectors step on the CPU: given no device, a collector whose policy has
+#: none keeps its carried step data without one too, and casts it leaf by leaf at every step
+COLLECTOR_DEVICE = torch.device("cpu")
+#: the collectors of this machine's backends (local, multiprocess): steps written into a
+#: preallocated batch, every frame tagged with the policy version it was collected with
+BUFFERED_COLLECTOR_OPTIONS = {"device": COLLECTOR_DEVICE, "use_buffers": True, "track_policy_version": True}
+#: the local `Collector`: the same without trajectory ids (nothing reads them; the
+#: multiprocess collector joins its workers' batches by them)
+LOCAL_COLLECTOR_OPTIONS = {**BUFFERED_COLLECTOR_OPTIONS, "track_traj_ids": False}
 RAY_INSTALL_HINT = 'pip install -e ".[distributed]"'
 
 
@@ -179,12 +188,15 @@ def make_collector(
     if backend == "ray":
         collector = _ray_collector(config.collector, factories, policy, common)
     else:
-        kind, envs = (Collector, factories[0]) if backend == "local" else (MultiSyncCollector, factories)
+        kind, envs, options = (
+            (Collector, factories[0], LOCAL_COLLECTOR_OPTIONS) if backend == "local"
+            else (MultiSyncCollector, factories, BUFFERED_COLLECTOR_OPTIONS)
+        )
         # steps are written into a preallocated batch (cloned for every batch it yields); building it
         # runs the policy once to find its output keys, which samples from torch's global generator:
         # forked, so the run's random stream (the actions sampled) does not depend on the buffers
         with torch.random.fork_rng():
-            collector = kind(envs, policy, use_buffers=True, track_policy_version=True, **common)
+            collector = kind(envs, policy, **options, **common)
     collector.update_policy_weights_()
     return collector
 
@@ -237,7 +249,7 @@ def _ray_collector(options: CollectorConfig, factories: list[Callable[[], EnvBas
     return RayCollector(
         factories, policy, collector_class=RayCollectorWorker, num_collectors=len(factories), sync=True,
         collector_kwargs={"track_policy_version": True}, remote_configs={"num_cpus": options.cpus_per_worker},
-        **common,
+        device=COLLECTOR_DEVICE, **common,
     )
 
 
