@@ -110,6 +110,13 @@ class TrainingConfig:
             `"reduce-overhead"` to replay the step as CUDA graphs on a GPU (no launch
             cost per kernel; the same as `"default"` on a CPU), `"max-autotune"`,
             `"max-autotune-no-cudagraphs"`.
+        lr_schedule / lr_epoch_schedule / lr_decay_factor: robomimic's per-epoch
+            learning-rate schedule of every optimiser (`learning_rate.scheduler_type`,
+            `epoch_schedule`, `decay_factor`; see `manipagents.trainers.schedules`):
+            an empty `lr_epoch_schedule` keeps the rates constant (robomimic's
+            default); `"multistep"` multiplies them by the factor at each listed epoch;
+            `"linear"` takes them down to `factor x` their initial value by the one
+            listed epoch.
     """
 
     num_epochs: int = 2000
@@ -125,6 +132,25 @@ class TrainingConfig:
     init_weights: str | None = None
     compile: bool = False
     compile_mode: Literal["default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs"] = "default"
+    lr_schedule: Literal["multistep", "linear"] = "multistep"
+    lr_epoch_schedule: tuple[int, ...] = ()
+    lr_decay_factor: float = 0.1
+
+    def __post_init__(self) -> None:
+        epochs = list(self.lr_epoch_schedule)
+        if any(e < 1 for e in epochs) or epochs != sorted(set(epochs)):
+            raise ConfigError(f"train.lr_epoch_schedule must list increasing epochs from 1, got {epochs}")
+        if self.lr_schedule == "linear" and len(epochs) > 1:
+            raise ConfigError(
+                f"train.lr_schedule=linear takes one epoch, where the rate reaches its final value; got {epochs}"
+            )
+        if not 0.0 < self.lr_decay_factor:
+            raise ConfigError(f"train.lr_decay_factor must be positive, got {self.lr_decay_factor}")
+        if epochs and self.compile:
+            raise ConfigError(
+                "train.compile with a learning-rate schedule (train.lr_epoch_schedule) is not supported: the "
+                "compiled optimiser step would recompile at every change of the rate; drop one of the two"
+            )
 
 
 @dataclass

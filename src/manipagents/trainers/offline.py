@@ -48,6 +48,7 @@ from .parts import AlgorithmParts, DataSpec, OptimizerGroup
 from .presets import rollout_horizon
 from .run_setup import derive_seed, load_source, run_outputs, seed_everything, training_device, with_dataset_env
 from .provenance import finish_run_record, start_run_record
+from .schedules import lr_scheduler
 from .selection import SELECTION_TAGS, EvalResult, PolicySelection
 
 __all__ = [
@@ -155,6 +156,10 @@ class OfflineTrainer:
         self._env: EnvBase | None = None
         self._terms_checked = False
         self._loss_keys = tuple(key for group in parts.optimizers for key in group.loss_keys)
+        self.lr_schedulers = {
+            group.name: schedule for group in parts.optimizers
+            if (schedule := lr_scheduler(config.train, group.optimizer)) is not None
+        }
         self._update_targets = _target_updates(parts.updaters)
         self._compiled = (
             CompiledStep(self._forward, self._update_parameters, config.train.compile_mode) if config.train.compile else None
@@ -173,6 +178,7 @@ class OfflineTrainer:
             for epoch in range(self.epoch + 1, cfg.train.num_epochs + 1):
                 metrics = self.train_epoch(bar)
                 self.epoch = epoch
+                self._step_lr_schedules(metrics)
                 tags: list[str] = []
                 if self.context.is_main:
                     valid = self.validate()
@@ -213,6 +219,14 @@ class OfflineTrainer:
         metrics["time/sample_ms"] = 1e3 * sample_time / steps
         metrics["time/step_ms"] = 1e3 * step_time / steps
         return metrics
+
+    def _step_lr_schedules(self, metrics: dict[str, float]) -> None:
+        """End of an epoch: step every learning-rate schedule (robomimic's `on_epoch_end`) and log
+        the rate each optimiser trained this epoch with."""
+        for group in self.parts.optimizers:
+            metrics[f"optim/lr_{group.name}"] = group.optimizer.param_groups[0]["lr"]
+        for schedule in self.lr_schedulers.values():
+            schedule.step()
 
     def optimize(self, batch: TensorDictBase) -> TensorDictBase:
         """One gradient step of every optimiser on `batch` (`backward`, then `apply_gradients`);
@@ -418,6 +432,7 @@ class OfflineTrainer:
             "step": self.step,
             "model": self.parts.loss.state_dict(),
             "optimizers": {g.name: g.optimizer.state_dict() for g in self.parts.optimizers},
+            "lr_schedulers": {name: schedule.state_dict() for name, schedule in self.lr_schedulers.items()},
             "normalizer": normalizer_state(self.normalizer),
             "specs": self.spec.to_dict(),
             "rng": rng if rng is not None else [capture_rng_state(self.generators)],
@@ -432,6 +447,14 @@ class OfflineTrainer:
             if group.name not in saved:
                 raise KeyError(f"the checkpoint has no state for optimiser {group.name!r} (it has {sorted(saved)})")
             group.optimizer.load_state_dict(saved[group.name])
+        schedules = payload.get("lr_schedulers", {})
+        if set(schedules) != set(self.lr_schedulers):
+            raise ValueError(
+                f"the checkpoint has learning-rate schedules for {sorted(schedules) or 'no optimiser'} but the "
+                f"config schedules {sorted(self.lr_schedulers) or 'none'} (train.lr_epoch_schedule)"
+            )
+        for name, schedule in self.lr_schedulers.items():
+            schedule.load_state_dict(schedules[name])
         if (self.normalizer is None) != (payload["normalizer"] is None):
             raise ValueError("the checkpoint and the config disagree on observation/action normalisation")
         if self.normalizer is not None:
