@@ -21,8 +21,15 @@ ADDED = {
     "collector": {"backend": "local", "num_workers": 1, "envs_per_worker": None, "address": None, "cpus_per_worker": 1.0},
 }
 # Fields added to existing sections since, with their defaults: compiled training steps
-# (`train.compile`, off by default, and its `torch.compile` mode).
-ADDED_FIELDS = {("train", "compile"): False, ("train", "compile_mode"): "default"}
+# (`train.compile`, off by default, and its `torch.compile` mode), and robomimic's
+# learning-rate schedule (none by default, as in robomimic's presets).
+ADDED_FIELDS = {
+    ("train", "compile"): False,
+    ("train", "compile_mode"): "default",
+    ("train", "lr_schedule"): "multistep",
+    ("train", "lr_epoch_schedule"): [],
+    ("train", "lr_decay_factor"): 0.1,
+}
 
 
 def _recorded() -> dict[str, dict]:
