@@ -64,13 +64,21 @@ class SyntheticSource:
         return self._td
 
 
+#: the flat algorithms' networks at test size
+SMALL_NETWORKS = {
+    "bc": ["algo.actor.mlp_dims=[16]"],
+    "bc_rnn": ["algo.rnn.hidden_size=16"],
+    "bcq": ["algo.critic_dims=[16]", "algo.vae_dims=[16]", "algo.actor_dims=[16]", "algo.perturbation=true"],
+    "cql": ["algo.critic_dims=[16]", "algo.actor_dims=[16]"],
+}
+
+
 def tiny_config(preset: str, tmp_path, *overrides: str):
-    """``preset`` shrunk to test size: small networks, few short epochs, no rollouts."""
-    small = "algo.rnn.hidden_size=16" if preset.startswith("bc_rnn") else "algo.actor.mlp_dims=[16]"
+    """``preset`` (a flat algorithm's) shrunk to test size: small networks, few short epochs, no rollouts."""
     return apply_overrides(
         get_preset(preset),
         [
-            small,
+            *SMALL_NETWORKS[preset.split("/")[0]],
             "train.num_epochs=4",
             "train.steps_per_epoch=5",
             "train.batch_size=8",

@@ -11,14 +11,8 @@ from manipagents.trainers.config import apply_overrides
 from manipagents.trainers.evaluation import RolloutPolicy
 from manipagents.trainers.offline import data_spec, make_eval_env, observation_keys
 
+from .synthetic import SMALL_NETWORKS as TINY
 from .synthetic import SyntheticSource
-
-TINY = {
-    "bc": ["algo.actor.mlp_dims=[16]"],
-    "bc_rnn": ["algo.rnn.hidden_size=16"],
-    "bcq": ["algo.critic_dims=[16]", "algo.vae_dims=[16]", "algo.actor_dims=[16]", "algo.perturbation=true"],
-    "cql": ["algo.critic_dims=[16]", "algo.actor_dims=[16]"],
-}
 
 
 def _parts(name: str, source: SyntheticSource):

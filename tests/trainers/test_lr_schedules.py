@@ -35,12 +35,8 @@ def test_every_epoch_trains_with_the_scheduled_rate(tmp_path, schedule, expected
 
 
 def test_every_optimiser_of_an_algorithm_follows_the_schedule(tmp_path):
-    small = ["algo.critic_dims=[16]", "algo.vae_dims=[16]", "algo.actor_dims=[16]", "algo.perturbation=true"]
-    tiny = ["train.num_epochs=4", "train.steps_per_epoch=2", "train.batch_size=8", "train.validation_batches=1",
-            "eval.every_epochs=0", "logging.progress=false", f"output_dir={tmp_path}"]
-    cfg = apply_overrides(get_preset("bcq/low_dim/ph"), [*small, *tiny, "train.lr_epoch_schedule=[1]",
-                          "train.lr_decay_factor=0.5", "algo.critic_lr=1e-3", "algo.action_sampler_lr=2e-3",
-                          "algo.actor_lr=4e-3"])
+    cfg = tiny_config("bcq/low_dim/ph", tmp_path, "train.lr_epoch_schedule=[1]", "train.lr_decay_factor=0.5",
+                      "algo.critic_lr=1e-3", "algo.action_sampler_lr=2e-3", "algo.actor_lr=4e-3")
     history = train(cfg, source=SyntheticSource()).history
     for group, lr in (("critic", 1e-3), ("action_sampler", 2e-3), ("actor", 4e-3)):
         assert _rates(history, group) == pytest.approx([lr] + [0.5 * lr] * 3, rel=1e-12)
