@@ -26,8 +26,9 @@ loop, and ``gymnasium.vector.SyncVectorEnv`` of as many envs as each TorchRL row
 in turn is itself slower per step than one, through either API). The "floor" rows run the
 same envs with tasks that return a cached step instead of stepping MuJoCo, through
 ``env.rollout`` and through the ``Collector``: the cost of TorchRL's per-step work plus our
-wrapper, which bounds the ratio at about ``t_gym / (t_gym + t_floor)``. Every row steps episodes of ``EPISODE`` steps (Lift's
-training episodes in the online preset) and resets between them, through its own API
+wrapper, which bounds the ratio at about ``t_gym / (t_gym + t_floor)``. Every row steps
+episodes of ``EPISODE`` steps (Lift's training episodes in the online preset) and resets
+between them, through its own API
 (``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL), so that every
 row does the same work, resets included. Rows run in alternating rounds; wall-clock and
 process-CPU rates are both reported (on a shared machine the CPU-time ratio is the
@@ -169,23 +170,6 @@ def _num_envs(env) -> int:
     return int(np.prod(env.batch_size)) if env.batch_size else 1
 
 
-def _torchrl_runner(env, steps: int):
-    """A timed ``env.rollout`` of ``steps`` env steps whose policy replays pre-drawn random actions."""
-    import torch
-
-    num_envs = _num_envs(env)
-    batch_steps = steps // num_envs
-    actions = torch.rand(batch_steps, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
-    env.set_seed(0)
-
-    def run():
-        replay = iter(actions)
-        env.rollout(batch_steps, lambda td: td.set("action", next(replay)), break_when_any_done=False)
-
-    env.rollout(3)  # warm-up: first reset and spec caches
-    return run, batch_steps * num_envs
-
-
 class _ReplayPolicy:
     """A policy that sets pre-drawn actions in turn, as the gymnasium loop steps them."""
 
@@ -196,6 +180,24 @@ class _ReplayPolicy:
         tensordict.set("action", self.actions[self.t % len(self.actions)])
         self.t += 1
         return tensordict
+
+
+def _torchrl_runner(env, steps: int):
+    """A timed ``env.rollout`` of ``steps`` env steps whose policy replays pre-drawn random actions."""
+    import torch
+
+    num_envs = _num_envs(env)
+    batch_steps = steps // num_envs
+    actions = torch.rand(batch_steps, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    env.set_seed(0)
+
+    policy = _ReplayPolicy(actions)  # a run takes every action once, so each run replays them from the first
+
+    def run():
+        env.rollout(batch_steps, policy, break_when_any_done=False)
+
+    env.rollout(3)  # warm-up: first reset and spec caches
+    return run, batch_steps * num_envs
 
 
 def _collector_runner(env, steps: int):
