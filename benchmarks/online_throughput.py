@@ -11,20 +11,29 @@ collection and in the updates, from the trainer's own `time/collect_s` / `time/u
 (the first batch, which warms the workers up, is left out; starting the workers is not
 timed). Scaling efficiency = 2 workers' rate / (2 x 1 worker's rate).
 
-The anchor: `gymnasium.vector.SyncVectorEnv` of 8 `manipagents/Lift-v0` envs stepped by
-the same policy network (LSTM, untrained), with the same observations (privileged state
-included) and staged reward, in a plain loop; the TorchRL rows are printed as a ratio of
-its frames/s. Every process uses one torch thread.
+The anchor: `gymnasium.vector.SyncVectorEnv` of as many `manipagents/Lift-v0` envs as the
+local row steps, stepped by the same policy network (LSTM, untrained), with the same
+observations (privileged state included), staged reward and episode starts (the preset's
+demonstration curriculum: a stored state with probability 1 - eps, drawn by the same
+`draw_start`), in a plain loop. Every process uses one torch thread.
 
-    python benchmarks/online_throughput.py                     # ~3 minutes on 2 cores
-    python benchmarks/online_throughput.py --batches 20 --out benchmarks/results/online_throughput-DATE.txt
-    python benchmarks/online_throughput.py --batches 20 --envs-per-worker 16
+Each round runs the anchor before and after every row (anchor, local, anchor,
+multiprocess, anchor, ...), and each ratio is the row's rate over the mean of the two
+anchor runs around it, so a drift of the machine's speed during the round reaches a row
+and its anchor alike; the table gives the medians over `--rounds` rounds, with the
+per-round collection ratios beside them.
+
+    python benchmarks/online_throughput.py                     # ~5 minutes on 2 cores
+    python benchmarks/online_throughput.py --rounds 5 --out benchmarks/results/online_throughput-DATE.txt
+    python benchmarks/online_throughput.py --rounds 5 --envs-per-worker 16
+    python benchmarks/online_throughput.py algo.curriculum=false --backends local   # random starts in both loops
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -42,21 +51,25 @@ ROWS = [("local", 1), ("multiprocess", 1), ("multiprocess", 2), ("ray", 1), ("ra
 def parse_args() -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--batches", type=int, default=8, help="collected batches per row (the first is not timed)")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds of the anchor and every row, in turn")
     parser.add_argument("--episodes", type=int, default=10, help="generated demonstrations")
-    parser.add_argument("--backends", nargs="+", default=["local", "multiprocess", "ray"])
+    parser.add_argument("--backends", nargs="+", default=["local", "multiprocess", "ray"],
+                        choices=["local", "multiprocess", "ray"])
     parser.add_argument("--envs-per-worker", type=int, metavar="N",
                         help="weak scaling: every worker steps N envs (a batch holds workers x N); "
                              "default: the preset's envs split between the workers")
     parser.add_argument("--out", type=Path, help="also write the output to this file")
+    parser.add_argument("overrides", nargs="*", metavar="key=value",
+                        help="overrides of the preset, read by both loops (e.g. algo.curriculum=false)")
     return parser.parse_args()
 
 
-def base_config(dataset: Path, out: Path, batches: int, envs_per_worker: int | None):
+def base_config(dataset: Path, out: Path, batches: int, envs_per_worker: int | None, overrides: list[str] = ()):
     from manipagents.trainers import apply_overrides, get_preset
 
     envs = [] if envs_per_worker is None else [f"algo.num_envs={envs_per_worker}"]
     config = apply_overrides(get_preset("gail_ppo/low_dim/lift"),
-                             [f"dataset={dataset}", f"output_dir={out}", "env=Lift", *envs])
+                             [f"dataset={dataset}", f"output_dir={out}", "env=Lift", *envs, *overrides])
     return apply_overrides(config, [
         f"algo.total_frames={batches * config.algo.frames_per_batch}", "eval.every_epochs=0",
         "logging.progress=false", "logging.plot=false", "train.num_threads=1",
@@ -83,24 +96,43 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
 
 
 def gymnasium_loop(config, source, batches: int) -> float:
-    """Collected frames/s of a plain `SyncVectorEnv` loop with the same policy network (first batch untimed)."""
+    """Collected frames/s of a plain `SyncVectorEnv` loop with the same policy network and
+    episode starts (first batch untimed)."""
     import gymnasium
     import numpy as np
     import torch
     from tensordict import TensorDict
 
+    from manipagents.envs.curriculum import draw_start
     from manipagents.trainers.offline import build_parts
-    from manipagents.trainers.online import _episode_length, _probe_spec
+    from manipagents.trainers.online import _episode_length, _probe_spec, make_curriculum
 
     algo = config.algo
     parts = build_parts(config, _probe_spec(config), source, torch.device("cpu"))
     policy = parts.policy
-    make = lambda: gymnasium.make(  # noqa: E731
-        "manipagents/Lift-v0", max_episode_steps=_episode_length(config), reward=algo.reward,
-        extra_obs=("privileged",), terminate_on_success=False,
-    )
-    envs = gymnasium.vector.SyncVectorEnv([make] * algo.num_envs)
+    curriculum = make_curriculum(config, source)
+    clusters = [] if curriculum is None else list(curriculum.clusters.values())
+    eps = 1.0 if curriculum is None else curriculum.eps
+
+    class CurriculumStarts(gymnasium.Wrapper):
+        """Plain resets (the vector env's autoresets included) start where the training env's do."""
+
+        def __init__(self, env, seed: int) -> None:
+            super().__init__(env)
+            self.rng = np.random.default_rng(seed)
+
+        def reset(self, *, seed=None, options=None):
+            start = draw_start(self.rng, clusters, eps) if options is None else None
+            return self.env.reset(seed=seed, options=options if start is None else {"state": start})
+
+    def make(i: int):
+        return lambda: CurriculumStarts(gymnasium.make(
+            "manipagents/Lift-v0", max_episode_steps=_episode_length(config), reward=algo.reward,
+            extra_obs=("privileged",), terminate_on_success=False,
+        ), seed=i)
+
     n = algo.num_envs
+    envs = gymnasium.vector.SyncVectorEnv([make(i) for i in range(n)])
     obs, _ = envs.reset(seed=0)
     memory = TensorDict({key: spec.zero().expand(n, *spec.shape).clone()  # the recurrent state, zero at the start
                          for primer in policy.make_tensordict_primer().transforms for key, spec in primer.primers.items()}, [n])
@@ -145,27 +177,45 @@ def main() -> None:
     lines = header(args)
     print("\n".join(lines), flush=True)
     source = load_lerobot(cached_demonstrations("Lift", "ph", args.episodes, seed=0))
+    rows = [(b, w) for b, w in ROWS if b in args.backends]
+    anchors: list[float] = []
+    runs: dict[tuple[str, int], list[dict[str, float]]] = {row: [] for row in rows}
     with tempfile.TemporaryDirectory() as out:
-        config = base_config(source.root, Path(out), args.batches, args.envs_per_worker)
-        anchor = gymnasium_loop(config, source, args.batches)
-        results = {(b, w): training_loop(config, source, b, w, args.envs_per_worker)
-                   for b, w in ROWS if b in args.backends}
+        config = base_config(source.root, Path(out), args.batches, args.envs_per_worker, args.overrides)
+        for _ in range(args.rounds):  # every row between two anchor runs: its ratio is over their mean
+            before = gymnasium_loop(config, source, args.batches)
+            anchors.append(before)
+            for backend, workers in rows:
+                result = training_loop(config, source, backend, workers, args.envs_per_worker)
+                after = gymnasium_loop(config, source, args.batches)
+                anchors.append(after)
+                reference = (before + after) / 2
+                result["collect_ratio"] = result["collect"] / reference
+                result["loop_ratio"] = result["loop"] / reference
+                runs[backend, workers].append(result)
+                before = after
+    median = statistics.median
+    results = {row: {key: median(r[key] for r in rounds) for key in rounds[0]} for row, rounds in runs.items()}
+    anchor = median(anchors)
     layout = ("envs split between the workers" if args.envs_per_worker is None
               else f"{args.envs_per_worker} envs per worker, the anchor steps {args.envs_per_worker}")
     table = [
         "",
         f"GAIL + PPO on Lift ({config.algo.num_envs} envs x {config.algo.window} steps per batch, {layout}, "
         f"{config.algo.ppo_updates} PPO + {config.algo.discriminator_updates} discriminator updates per batch, "
-        f"{args.batches - 1} timed batches)",
-        f"{'row':34s} {'frames/s':>9s} {'ratio':>6s} {'collect frames/s':>17s} {'ratio':>6s} {'collect':>8s} {'update':>7s}",
-        f"{'gymnasium SyncVectorEnv + policy':34s} {anchor:9.1f} {1.0:6.2f} {anchor:17.1f} {1.0:6.2f} {1.0:8.0%} {0.0:7.0%}",
+        f"{args.batches - 1} timed batches per row and round, {args.rounds} rounds; medians over rounds)",
+        f"{'row':34s} {'frames/s':>9s} {'ratio':>6s} {'collect frames/s':>17s} {'ratio':>6s} {'collect':>8s} {'update':>7s}"
+        "  collect ratio per round",
+        f"{'gymnasium SyncVectorEnv + policy':34s} {anchor:9.1f} {1.0:6.2f} {anchor:17.1f} {1.0:6.2f} {1.0:8.0%} {0.0:7.0%}"
+        f"  anchor runs' frames/s {min(anchors):.0f}-{max(anchors):.0f}",
     ]
     for (backend, workers), r in results.items():
+        per_round = " ".join(f"{run['collect_ratio']:.2f}" for run in runs[backend, workers])
         table.append(
-            f"{f'{backend}, {workers} worker' + ('s' if workers > 1 else ''):34s} {r['loop']:9.1f} {r['loop'] / anchor:6.2f} "
-            f"{r['collect']:17.1f} {r['collect'] / anchor:6.2f} {r['collect_share']:8.0%} {r['update_share']:7.0%}"
+            f"{f'{backend}, {workers} worker' + ('s' if workers > 1 else ''):34s} {r['loop']:9.1f} {r['loop_ratio']:6.2f} "
+            f"{r['collect']:17.1f} {r['collect_ratio']:6.2f} {r['collect_share']:8.0%} {r['update_share']:7.0%}  {per_round}"
         )
-    table.append("ratios: over the gymnasium loop; collect / update: shares of the training loop's wall time")
+    table.append("ratios: over the mean of the two anchor runs around the row; collect / update: shares of the training loop's wall time")
     for backend in ("multiprocess", "ray"):
         if (backend, 1) in results and (backend, 2) in results:
             one, two = results[backend, 1], results[backend, 2]

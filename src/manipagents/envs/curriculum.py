@@ -19,7 +19,7 @@ starts; the tasks of a batch get different seeds, so they draw independently).
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,7 +30,7 @@ from manipagents.data.errors import DatasetError
 from manipagents.envs.base import ManipulationEnv
 from manipagents.envs.registry import TASKS, resolve_task
 
-__all__ = ["DemoCurriculumReset"]
+__all__ = ["DemoCurriculumReset", "draw_start"]
 
 STATE_KEY = "state"
 
@@ -43,6 +43,26 @@ def _stage_clusters(env: ManipulationEnv, states: np.ndarray) -> dict[int, np.nd
         env.set_state(state)
         stages[i] = env.stage()
     return {int(k): states[stages == k] for k in np.unique(stages)}
+
+
+def draw_start(
+    rng: np.random.Generator, clusters: Sequence[np.ndarray], random_start_prob: float
+) -> np.ndarray | None:
+    """One episode's start (Zhu et al. Sec. III-B2): `None` (the task's random initial
+    state) with probability `random_start_prob` or when there are no clusters, else a state
+    drawn uniformly from a uniformly chosen cluster.
+
+    Examples:
+        >>> rng = np.random.default_rng(0)
+        >>> draw_start(rng, [np.zeros((1, 3))], 0.0)
+        array([0., 0., 0.])
+        >>> draw_start(rng, [np.zeros((1, 3))], 1.0) is None
+        True
+    """
+    if not clusters or rng.random() < random_start_prob:
+        return None
+    cluster = clusters[rng.integers(len(clusters))]
+    return cluster[rng.integers(len(cluster))]
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Sequence
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -29,11 +29,9 @@ from torchrl.envs import (
 )
 
 from manipagents.envs.base import ManipulationEnv
+from manipagents.envs.curriculum import DemoCurriculumReset, draw_start
 from manipagents.envs.registry import TASKS, default_horizon, resolve_task
 from manipagents.envs.transforms.domain_randomization import DomainRandomizationConfig, DomainRandomizer
-
-if TYPE_CHECKING:
-    from manipagents.envs.curriculum import DemoCurriculumReset
 
 __all__ = ["ManipulationTorchEnv", "make_env", "wrap_env", "reset_to_state", "can_render_offscreen"]
 
@@ -249,7 +247,9 @@ class ManipulationTorchEnv(EnvBase):
         mask = None if tensordict is None or not self.batch_size else tensordict.get("_reset", None)
         rows = range(len(self._tasks)) if mask is None else mask.reshape(-1).nonzero().flatten().tolist()
         for i in rows:
-            start = states[i] if states[i] is not None else self._curriculum_state(i)
+            start = states[i]
+            if start is None:  # the demonstration curriculum (Zhu et al. Sec. III-B2), from task i's own generator
+                start = draw_start(self._curriculum_rngs[i], self._reset_clusters, self._random_reset_prob)
             if self._randomizers[i] is not None:
                 self._randomizers[i].randomize()
             task = self._tasks[i]
@@ -280,15 +280,6 @@ class ManipulationTorchEnv(EnvBase):
                 f"({n}, state_size), got {state.shape}"
             )
         return list(state)
-
-    def _curriculum_state(self, i: int) -> np.ndarray | None:
-        """Zhu et al. Sec. III-B2: with probability eps a random start, else a stored state
-        of a uniformly chosen cluster (drawn from task `i`'s own generator)."""
-        rng = self._curriculum_rngs[i]
-        if not self._reset_clusters or rng.random() < self._random_reset_prob:
-            return None
-        cluster = self._reset_clusters[rng.integers(len(self._reset_clusters))]
-        return cluster[rng.integers(len(cluster))]
 
     def set_seed(self, seed: int | None = None, static_seed: bool = False) -> int | None:
         """Seed task `i` with the seed `SerialEnv` gives its `i`-th sub-env; return the next seed."""
