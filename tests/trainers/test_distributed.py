@@ -11,6 +11,7 @@ under torchrun ends where the uninterrupted run ends.
 from __future__ import annotations
 
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -213,7 +214,8 @@ def test_an_example_launched_unchanged_by_torchrun_collects_once_and_writes_one_
     done = subprocess.run(command, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
     assert done.returncode == 0, done.stderr[-3000:]
     assert [p.name for p in (tmp_path / "cache" / "demonstrations").iterdir()] == ["Lift-ph-low_dim-6ep-seed0"]
-    assert done.stderr.replace("\r", "\n").count("collect Lift ph: 100%") == 1
+    # one bar started (tqdm may print a finished bar twice, at its last update and at close)
+    assert len(re.findall(r"collect Lift ph: +0%\|[^\r\n]*\| 0/6 \[00:00<\?", done.stderr)) == 1
     (run,) = (tmp_path / "runs").glob("*/*")
     assert (run / "checkpoints" / "last.pt").is_file()
     assert done.stdout.count("policy selection") == 1
