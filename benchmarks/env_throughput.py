@@ -19,8 +19,10 @@ dm_control.
 The TorchRL section times ``env.rollout(n, policy)`` and a ``Collector`` batch (the path of
 online training, built with the online trainer's options), both with a policy that replays
 pre-drawn random actions as the gymnasium loop does, for ``make_env``
-with 1 and 8 envs and the batched ``ManipulationTorchEnv(num_envs=N)`` under the same
-``StepCounter`` + ``InitTracker`` wrapping, against our gymnasium API: one env in a plain
+with 1 and 8 envs and the batched ``ManipulationTorchEnv(num_envs=N)``, wrapped as ``make_env``
+wraps it (the env counts its steps and marks episode starts itself, ``horizon=``), plus the
+8-env Collector row under TorchRL's ``StepCounter`` + ``InitTracker`` instead (what that
+counting saves), against our gymnasium API: one env in a plain
 loop, and ``gymnasium.vector.SyncVectorEnv`` of as many envs as each TorchRL row steps (the
 "matched" ratio: the same physics work, so only the API differs; stepping N MuJoCo models
 in turn is itself slower per step than one, through either API). The "floor" rows run the
@@ -29,7 +31,7 @@ same envs with tasks that return a cached step instead of stepping MuJoCo, throu
 wrapper, which bounds the ratio at about ``t_gym / (t_gym + t_floor)``. Every row steps
 episodes of ``EPISODE`` steps (Lift's training episodes in the online preset) and resets
 between them, through its own API
-(``TimeLimit`` and autoreset for gymnasium, ``StepCounter`` for TorchRL), so that every
+(``TimeLimit`` and autoreset for gymnasium, the env's horizon for TorchRL), so that every
 row does the same work, resets included. Rows run in alternating rounds; wall-clock and
 process-CPU rates are both reported (on a shared machine the CPU-time ratio is the
 steadier one). Within a round each TorchRL row runs back to back with its matched
@@ -232,17 +234,19 @@ def _physics_free(env):
 def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, dict[str, float]]:
     """Gymnasium API vs the TorchRL path, rows timed in alternating rounds (medians)."""
     import torch
-    from torchrl.envs import Compose, InitTracker, StepCounter, TransformedEnv
-
     from manipagents.envs import make_env
-    from manipagents.envs.torchrl_env import ManipulationTorchEnv
+    from manipagents.envs.torchrl_env import ManipulationTorchEnv, wrap_env
 
     torch.set_num_threads(1)
     horizon = EPISODE
     task = dict(terminate_on_success=False)
 
-    def wrapped(base):
-        return TransformedEnv(base, Compose(StepCounter(max_steps=horizon), InitTracker()))
+    def batch(n, physics=True, counted=True):
+        """``n`` tasks (``None``: one unbatched) in one ``ManipulationTorchEnv``, wrapped as ``make_env`` does (or under
+        ``StepCounter`` + ``InitTracker`` with ``counted=False``)."""
+        env = ManipulationTorchEnv("Lift", num_envs=n, horizon=horizon if counted else None, **task)
+        env = env if physics else _physics_free(env)
+        return wrap_env(lambda: env, horizon=None if counted else horizon)
 
     def gym_vector(n: int) -> str:
         return f"gymnasium SyncVectorEnv, {n} envs"
@@ -256,21 +260,19 @@ def torchrl_path(steps: int, repeats: int, batch_sizes: list[int]) -> dict[str, 
     name = f"TorchRL make_env, 8 envs ({type(eight.base_env).__name__})"
     rows[name], matched[name] = _torchrl_runner(eight, steps), gym_vector(8)
     for n in batch_sizes:
-        env = wrapped(ManipulationTorchEnv("Lift", num_envs=n, **task))
         name = f"TorchRL ManipulationTorchEnv(num_envs={n})"
-        rows[name], matched[name] = _torchrl_runner(env, steps), gym_vector(n)
-        env = wrapped(ManipulationTorchEnv("Lift", num_envs=n, **task))
+        rows[name], matched[name] = _torchrl_runner(batch(n), steps), gym_vector(n)
         name = f"TorchRL Collector, ManipulationTorchEnv(num_envs={n})"
-        rows[name], matched[name] = _collector_runner(env, steps), gym_vector(n)
+        rows[name], matched[name] = _collector_runner(batch(n), steps), gym_vector(n)
+    name = "TorchRL Collector, 8 envs, StepCounter + InitTracker"
+    rows[name], matched[name] = _collector_runner(batch(8, counted=False), steps), gym_vector(8)
     floors, collector_floors = {}, {}
     for n in [None, *batch_sizes]:
         floors[n or 1] = f"floor: same, physics-free, {n or 1} env{'s' if n else ''}"
-        env = wrapped(_physics_free(ManipulationTorchEnv("Lift", num_envs=n, **task)))
-        rows[floors[n or 1]] = _torchrl_runner(env, steps)
+        rows[floors[n or 1]] = _torchrl_runner(batch(n, physics=False), steps)
     for n in batch_sizes:
         collector_floors[n] = f"floor: Collector, physics-free, {n} envs"
-        env = wrapped(_physics_free(ManipulationTorchEnv("Lift", num_envs=n, **task)))
-        rows[collector_floors[n]] = _collector_runner(env, steps)
+        rows[collector_floors[n]] = _collector_runner(batch(n, physics=False), steps)
 
     # Each round times every row; a TorchRL row runs back to back with its matched gymnasium row
     # (in alternating order), and their CPU ratio is one paired sample: the machine's speed drifts

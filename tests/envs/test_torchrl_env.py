@@ -9,7 +9,7 @@ from torchrl.envs import Compose, InitTracker, SerialEnv, StepCounter, Transform
 from torchrl.envs.utils import check_env_specs
 
 from manipagents.envs import default_horizon, make_env, reset_to_state
-from manipagents.envs.torchrl_env import ManipulationTorchEnv
+from manipagents.envs.torchrl_env import ManipulationTorchEnv, wrap_env
 
 
 @pytest.mark.parametrize("task", ["Lift", "PickPlaceCan", "NutAssemblySquare", "Stack"])
@@ -40,7 +40,7 @@ def test_default_horizons_follow_robomimic_table_5():
     assert default_horizon("Lift") == 400 and default_horizon("can", "mh") == 500
     assert default_horizon("square", "worse_okay") == 500 and default_horizon("Stack") == 500
     env = make_env("Lift", seed=0)
-    assert env.transform[0].max_steps == 400
+    assert env.base_env.horizon == 400 and len(env.transform) == 0  # the env counts its own steps
     short = make_env("Lift", horizon=5, seed=0)
     td = short.rollout(20, break_when_any_done=False)
     assert td["next", "truncated"][:5].squeeze(-1).tolist() == [False] * 4 + [True]
@@ -125,6 +125,47 @@ def test_batched_env_emits_what_a_serial_env_of_single_envs_emits():
     for key in a.keys(True, True):
         torch.testing.assert_close(b[key], a[key], rtol=0, atol=0, msg=f"{key} differs")
     assert a["is_init"][:, 4].all()  # the horizon reset happened inside the rollout
+
+
+@pytest.mark.parametrize("num_envs", [None, 3])
+def test_counting_steps_in_the_env_equals_step_counter_and_init_tracker(num_envs):
+    """`ManipulationTorchEnv(horizon=4)` against the same env under `StepCounter(4)` + `InitTracker()`:
+    every key equal, through a partial reset that puts the tasks' episodes out of step and
+    the horizon resets `rollout` makes after it."""
+    kwargs = dict(num_envs=num_envs, reward="staged")
+    wrapped = wrap_env(lambda: ManipulationTorchEnv("Lift", **kwargs), horizon=4)
+    native = wrap_env(lambda: ManipulationTorchEnv("Lift", horizon=4, **kwargs), horizon=None)
+    check_env_specs(native)
+    assert set(native.observation_spec.keys(True, True)) == set(wrapped.observation_spec.keys(True, True))
+    assert native.full_done_spec == wrapped.full_done_spec
+    runs = []
+    for env in (wrapped, native):
+        env.set_seed(7)
+        policy = _fixed_actions(env, 14)
+        head = env.rollout(2, policy, break_when_any_done=False)
+        td = env.reset(head[..., -1]["next"].exclude("reward").set("_reset", torch.tensor([[False], [True], [False]])
+                       if num_envs else torch.tensor([True])))
+        tail = env.rollout(12, policy, auto_reset=False, tensordict=td, break_when_any_done=False)
+        runs.append(torch.cat([head, tail], -1))
+    a, b = runs
+    assert set(b.keys(True, True)) == set(a.keys(True, True))
+    for key in a.keys(True, True):
+        torch.testing.assert_close(b[key], a[key], rtol=0, atol=0, msg=f"{key} differs")
+    counts = a["next", "step_count"].reshape(-1, 14)
+    if num_envs:  # task 1 restarted after 2 steps: its horizon falls 2 steps after the others'
+        assert counts[0, :6].tolist() == [1, 2, 3, 4, 1, 2] and counts[1, :6].tolist() == [1, 2, 1, 2, 3, 4]
+        assert a["is_init"][:, 2].tolist() == [[False], [True], [False]]
+    else:
+        assert counts[0, :7].tolist() == [1, 2, 1, 2, 3, 4, 1]
+
+
+def test_wrap_env_refuses_counting_steps_twice_or_not_at_all():
+    with pytest.raises(ValueError, match="already counts its steps"):
+        wrap_env(lambda: ManipulationTorchEnv("Lift", horizon=4), horizon=4)
+    with pytest.raises(ValueError, match="emits no 'step_count'"):
+        wrap_env(lambda: ManipulationTorchEnv("Lift"), horizon=None)
+    with pytest.raises(ValueError, match="horizon must be"):
+        ManipulationTorchEnv("Lift", horizon=0)
 
 
 def test_batched_env_images_and_specs():

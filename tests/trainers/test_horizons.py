@@ -4,16 +4,17 @@ from types import SimpleNamespace
 
 import pytest
 from torchrl.envs import StepCounter
-
 from manipagents.envs import TASKS, make_env
 from manipagents.envs.registry import HORIZONS, default_horizon
 from manipagents.trainers import OfflineTrainer, TrainConfig, apply_overrides, rollout_horizon
 
 
 def _max_steps(env) -> int:
-    (counter,) = [t for t in env.transform if isinstance(t, StepCounter)]
+    """The step at which `env` truncates its episodes: its `StepCounter`'s, or the tabletop
+    env's own horizon (it counts its steps: `tests/envs/test_torchrl_env.py`)."""
+    counters = [t.max_steps for t in env.transform if isinstance(t, StepCounter)]
     env.close()
-    return counter.max_steps
+    return counters[0] if counters else env.base_env.horizon
 
 
 @pytest.mark.parametrize("task", sorted(TASKS))

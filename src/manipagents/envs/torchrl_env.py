@@ -63,6 +63,11 @@ class ManipulationTorchEnv(EnvBase):
             for this task: plain resets start from its demonstration states (see
             `set_reset_states`). Passed here it reaches `ParallelEnv` workers with the
             env-creating function.
+        horizon: cut episodes at this many steps, counting them in the env itself: the
+            outputs gain `"step_count"` and `"is_init"`, equal to what TorchRL's
+            `StepCounter(max_steps=horizon)` and `InitTracker()` write (a step at the
+            horizon is truncated), without their per-step TensorDict work. `None`: no
+            counting (wrap the env in those transforms, as `wrap_env` does).
         **task_kwargs: forwarded to the task class (`obs_mode`, `reward`, `image_size`,
             `extra_obs`, `terminate_on_success`...).
 
@@ -95,10 +100,14 @@ class ManipulationTorchEnv(EnvBase):
         device: str | torch.device = "cpu",
         domain_randomization: DomainRandomizationConfig | None = None,
         curriculum: DemoCurriculumReset | None = None,
+        horizon: int | None = None,
         **task_kwargs: Any,
     ) -> None:
         if num_envs is not None and num_envs < 1:
             raise ValueError(f"num_envs must be None (one unbatched task) or at least 1, got {num_envs}")
+        if horizon is not None and horizon < 1:
+            raise ValueError(f"horizon must be None (no step counting) or at least 1, got {horizon}")
+        self.horizon = horizon
         batch_size = torch.Size([] if num_envs is None else [num_envs])
         super().__init__(device=device, batch_size=batch_size)
         self.task_name = resolve_task(task)
@@ -161,6 +170,11 @@ class ManipulationTorchEnv(EnvBase):
             stage=Bounded(0, n_stages - 1, shape=b + (1,), dtype=torch.int64, device=self.device),
             shape=b,
         )
+        if self.horizon is not None:  # the specs StepCounter and InitTracker add
+            self.observation_spec["step_count"] = Bounded(
+                0, torch.iinfo(torch.int64).max, shape=b + (1,), dtype=torch.int64, device=self.device
+            )
+            self.observation_spec["is_init"] = flag()
         self.action_spec = Bounded(-1.0, 1.0, shape=b + (7,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded(shape=b + (1,), dtype=torch.float32, device=self.device)
         self.done_spec = Composite(done=flag(), terminated=flag(), truncated=flag(), shape=b)
@@ -180,6 +194,8 @@ class ManipulationTorchEnv(EnvBase):
         self._terminated = np.zeros(b + (1,), dtype=bool)
         self._truncated = np.zeros(b + (1,), dtype=bool)
         self._not_done = np.zeros(b + (1,), dtype=bool)
+        self._step_count = np.zeros(b + (1,), dtype=np.int64)
+        self._is_init = np.zeros(b + (1,), dtype=bool)
         self._groups: dict[tuple[str, ...], list[tuple[str, str]]] = {}
         for name, key in self._keys.items():
             self._groups.setdefault(key[1:-1], []).append((key[-1], name))
@@ -218,6 +234,9 @@ class ManipulationTorchEnv(EnvBase):
         }
         if reward is not None:
             out["reward"] = tensor(reward)
+        if self.horizon is not None:
+            out["step_count"] = tensor(self._step_count)
+            out["is_init"] = tensor(self._is_init)
         # a TensorDict without a device would be cast leaf by leaf when EnvBase.step
         # nests it under "next" of the (device-bound) input
         td = TensorDict._new_unsafe(out, batch_size=self.batch_size, device=_CPU)
@@ -231,6 +250,10 @@ class ManipulationTorchEnv(EnvBase):
             self._reward[row] = reward
             self._terminated[row] = terminated
             self._truncated[row] = truncated
+        if self.horizon is not None:
+            self._step_count += 1
+            self._truncated |= self._step_count >= self.horizon
+            self._is_init[...] = False
         return self._emit(self._terminated, self._truncated, self._reward)
 
     def _reset(
@@ -246,6 +269,7 @@ class ManipulationTorchEnv(EnvBase):
         states = self._requested_states(state, list_of_kwargs)
         mask = None if tensordict is None or not self.batch_size else tensordict.get("_reset", None)
         rows = range(len(self._tasks)) if mask is None else mask.reshape(-1).nonzero().flatten().tolist()
+        self._is_init[...] = False
         for i in rows:
             start = states[i]
             if start is None:  # the demonstration curriculum (Zhu et al. Sec. III-B2), from task i's own generator
@@ -255,6 +279,8 @@ class ManipulationTorchEnv(EnvBase):
             task = self._tasks[i]
             obs, info = task.reset(options=None if start is None else {"state": start})
             self._write(self._rows[i], task, obs, info)
+            self._step_count[self._rows[i]] = 0
+            self._is_init[self._rows[i]] = True
         return self._emit(self._not_done, self._not_done)
 
     def _requested_states(
@@ -359,7 +385,10 @@ def make_env(
     Wraps `ManipulationTorchEnv` through `wrap_env`: with `num_envs > 1` one batched
     `ManipulationTorchEnv(num_envs=...)` steps the tasks in this process (equal, step for
     step, to a `SerialEnv` of single tasks), or a `ParallelEnv` of single tasks when
-    `parallel=True`. `horizon` defaults to the horizon table
+    `parallel=True`. The tasks count their steps and cut episodes at `horizon` themselves
+    (`ManipulationTorchEnv(horizon=...)`: the `"step_count"` and `"is_init"` of `StepCounter`
+    and `InitTracker`); the returned `TransformedEnv` starts with no transform, for
+    `append_transform`. `horizon` defaults to the horizon table
     ([`default_horizon`][manipagents.envs.default_horizon]: robomimic Table 5, 400; 500 when
     `dataset_type` is an MH type; Stack 500; Jaco 250). Reset to stored states with
     `reset_to_state`.
@@ -379,34 +408,39 @@ def make_env(
         )
     task = resolve_task(name)
     create = functools.partial(
-        ManipulationTorchEnv, task, device=device, obs_mode=obs_mode, reward=reward,
-        image_size=image_size, **task_kwargs,
+        ManipulationTorchEnv, task, device=device, obs_mode=obs_mode, reward=reward, image_size=image_size,
+        horizon=default_horizon(task, dataset_type) if horizon is None else horizon, **task_kwargs,
     )
-    horizon = default_horizon(task, dataset_type) if horizon is None else horizon
     if num_envs > 1 and not parallel:
         # one env steps the tasks in this process with batch size [num_envs]: the output of
         # a SerialEnv of single tasks, without its per-sub-env TensorDict work
         create, num_envs = functools.partial(create, num_envs=num_envs), 1
-    return wrap_env(create, num_envs, horizon=horizon, seed=seed, parallel=parallel, device=device)
+    return wrap_env(create, num_envs, horizon=None, seed=seed, parallel=parallel, device=device)
 
 
 def wrap_env(
     create: Callable[[], EnvBase],
     num_envs: int = 1,
     *,
-    horizon: int,
+    horizon: int | None,
     seed: int | None = None,
     parallel: bool = False,
     device: str | torch.device = "cpu",
 ) -> TransformedEnv:
     """The one wrapping of every task's env: `num_envs` copies of `create()` (one env, a
-    `SerialEnv`, or a `ParallelEnv` with `parallel=True`), episodes cut at `horizon` steps
-    (`StepCounter`), episode starts marked (`InitTracker`), seeded when `seed` is given.
+    `SerialEnv`, or a `ParallelEnv` with `parallel=True`) in a `TransformedEnv`, seeded
+    when `seed` is given. Every wrapped env emits `"step_count"` and `"is_init"`: with a
+    `horizon`, `StepCounter` cuts episodes at `horizon` steps and `InitTracker` marks
+    their starts; with `horizon=None` the created envs do both themselves
+    (`ManipulationTorchEnv(horizon=...)`) and the wrapping adds no transform.
 
     Examples:
         >>> env = wrap_env(lambda: ManipulationTorchEnv("Lift"), 2, horizon=3, seed=0)
         >>> env.rollout(5, break_when_any_done=False)["next", "truncated"][:, 2].all().item()
         True
+        >>> counted = wrap_env(lambda: ManipulationTorchEnv("Lift", horizon=3), 2, horizon=None, seed=0)
+        >>> counted.rollout(5, break_when_any_done=False)["next", "step_count"][0, :, 0].tolist()
+        [1, 2, 3, 1, 2]
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be at least 1, got {num_envs}")
@@ -414,7 +448,20 @@ def wrap_env(
         base: EnvBase = create()
     else:
         base = (ParallelEnv if parallel else SerialEnv)(num_envs, create, device=device)
-    env = TransformedEnv(base, Compose(StepCounter(max_steps=int(horizon)), InitTracker()))
+    counted = [key in base.observation_spec.keys() for key in ("step_count", "is_init")]
+    if horizon is None and not all(counted):
+        raise ValueError(
+            f"horizon=None keeps the created env's own step counting, but {type(base).__name__} "
+            "emits no 'step_count' / 'is_init': pass horizon=<steps> (StepCounter + InitTracker), "
+            "or create envs that count their steps (e.g. ManipulationTorchEnv(..., horizon=<steps>))"
+        )
+    if horizon is not None and any(counted):
+        raise ValueError(
+            f"the created env already counts its steps (it emits 'step_count' / 'is_init'); pass "
+            f"horizon=None rather than horizon={horizon}, which would add a second StepCounter"
+        )
+    transforms = [] if horizon is None else [StepCounter(max_steps=int(horizon)), InitTracker()]
+    env = TransformedEnv(base, Compose(*transforms))
     if seed is not None:
         env.set_seed(seed)
     return env

@@ -86,7 +86,7 @@ def evaluate(
 
     Args:
         env: a batched env (`batch_size=[num_envs]`) that ends episodes by itself
-            (`StepCounter(max_steps=horizon)`, termination at success).
+            (a horizon, as `make_env` sets, and termination at success).
         policy: reads the env's TensorDict and writes `"action"`.
         num_rollouts: R.
         max_steps: safety bound on the steps of one round (the horizon).

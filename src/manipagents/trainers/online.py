@@ -123,9 +123,9 @@ def make_training_env(
     create = functools.partial(
         ManipulationTorchEnv, config.env, num_envs=num_envs or algo.num_envs, reward=algo.reward, extra_obs=extra,
         obs_mode="all" if config.obs_mode == "image" else config.obs_mode, terminate_on_success=False,
-        curriculum=curriculum,
+        curriculum=curriculum, horizon=_episode_length(config),
     )
-    env = wrap_env(create, 1, horizon=_episode_length(config), seed=seed)
+    env = wrap_env(create, 1, horizon=None, seed=seed)
     if algo.action_dropping > 0:
         env.append_transform(ActionDropping(algo.action_dropping, seed=derive_seed(seed, 7)))
     return _with_transforms(env, parts)
