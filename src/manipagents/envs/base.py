@@ -322,9 +322,10 @@ class ManipulationEnv(gymnasium.Env):
     def state_size(self) -> int:
         return self._state_size
 
-    def get_state(self) -> np.ndarray:
-        """Flat float64 simulator state (see module docstring)."""
-        state = np.empty(self._state_size)
+    def get_state(self, out: np.ndarray | None = None) -> np.ndarray:
+        """Flat float64 simulator state (see module docstring), written into `out` when given
+        (a contiguous float64 array of `state_size` values)."""
+        state = np.empty(self._state_size) if out is None else out
         mujoco.mj_getState(self.model, self.data, state, _STATE_SPEC)
         return state
 

@@ -203,7 +203,7 @@ class ManipulationTorchEnv(EnvBase):
     def _write(self, row: Any, task: ManipulationEnv, obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
         for name, value in obs.items():
             self._obs[name][row] = value
-        self._state[row] = task.get_state()
+        task.get_state(out=self._state[row])
         self._success[row] = info["success"]
         self._stage[row] = info["stage"]
 
@@ -243,7 +243,7 @@ class ManipulationTorchEnv(EnvBase):
         return td if self.device == _CPU else td.to(self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").detach().cpu().numpy()
+        actions = tensordict.get("action").detach().numpy(force=True)
         for row, task in zip(self._rows, self._tasks):
             obs, reward, terminated, truncated, info = task.step(actions[row])
             self._write(row, task, obs, info)
