@@ -32,6 +32,7 @@ import functools
 import math
 import os
 from collections.abc import Callable, Iterator
+from datetime import timedelta
 from typing import Any
 
 import torch
@@ -245,12 +246,31 @@ def _ray_collector(options: CollectorConfig, factories: list[Callable[[], EnvBas
             f"{options.num_workers} x collector.cpus_per_worker={options.cpus_per_worker:g} needs {needed:g}: "
             "add nodes (ray start --address=...) or lower either setting"
         )
+    _allow_slow_ray_workers_to_join()
     # the remote collectors' own outputs are serialised to the learner, so their buffers may be reused
     return RayCollector(
         factories, policy, collector_class=RayCollectorWorker, num_collectors=len(factories), sync=True,
         collector_kwargs={"track_policy_version": True}, remote_configs={"num_cpus": options.cpus_per_worker},
         device=COLLECTOR_DEVICE, **common,
     )
+
+
+#: how long the learner waits for Ray workers to join the weight-sync process group (TorchRL: 60 s)
+RAY_WORKER_JOIN_TIMEOUT = timedelta(seconds=600)
+
+
+def _allow_slow_ray_workers_to_join() -> None:
+    """Give Ray workers `RAY_WORKER_JOIN_TIMEOUT` to join TorchRL's weight sync.
+
+    TorchRL 0.14's `RayWeightSyncScheme` gives every worker 60 s (its module constant
+    `_DIST_TIMEOUT`) to join the learner's gloo group on the first weight push; on a busy
+    machine a worker still building its envs misses that and the run fails with a
+    `DistStoreError`. The constant is read when the group is made, so raising it here
+    bounds the wait at `RAY_WORKER_JOIN_TIMEOUT` instead.
+    """
+    from torchrl.weight_update import _ray as ray_weight_sync
+
+    ray_weight_sync._DIST_TIMEOUT = max(ray_weight_sync._DIST_TIMEOUT, RAY_WORKER_JOIN_TIMEOUT)
 
 
 def collected_batches(collector: Any, config: TrainConfig) -> Iterator[TensorDictBase]:
