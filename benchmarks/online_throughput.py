@@ -21,7 +21,12 @@ Each round runs the anchor before and after every row (anchor, local, anchor,
 multiprocess, anchor, ...), and each ratio is the row's rate over the mean of the two
 anchor runs around it, so a drift of the machine's speed during the round reaches a row
 and its anchor alike; the table gives the medians over `--rounds` rounds, with the
-per-round collection ratios beside them.
+per-round collection ratios beside them. The machine's speed also moves within a row, by
+more than the two loops differ on a shared machine, so each row is also paired batch by
+batch: after every batch of the training loop (its updates and logging done, through
+`train_online(callbacks=...)`) one anchor batch of as many frames runs, and the `paired`
+column is the median, over every timed batch of every round, of the anchor batch's
+seconds over that batch's collection seconds.
 
     python benchmarks/online_throughput.py                     # ~5 minutes on 2 cores
     python benchmarks/online_throughput.py --rounds 5 --out benchmarks/results/online_throughput-DATE.txt
@@ -78,7 +83,9 @@ def base_config(dataset: Path, out: Path, batches: int, envs_per_worker: int | N
 
 def training_loop(config, source, backend: str, workers: int, envs_per_worker: int | None) -> dict[str, float]:
     """Frames/s and time shares of `train_online` on `backend` with `workers` workers (each with
-    `envs_per_worker` envs, or the preset's envs split between them)."""
+    `envs_per_worker` envs, or the preset's envs split between them), and the paired collection
+    ratio: after every batch an anchor batch of as many frames runs, and each timed batch's ratio
+    is the anchor batch's seconds over the batch's collection seconds; the median of those."""
     from manipagents.trainers import apply_overrides
     from manipagents.trainers.online import train_online
 
@@ -87,72 +94,104 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
     config = apply_overrides(config, [f"collector.backend={backend}", f"collector.num_workers={workers}",
                                       f"name={backend}-{workers}", *envs])
     config = apply_overrides(config, [f"algo.total_frames={batches * config.algo.frames_per_batch}"])
-    history = train_online(config, source=source).history[1:]
+    anchor = GymnasiumLoop(config, source)
+    anchor.batch()  # warm-up, as the training loop's first batch
+    pairs = []
+
+    def paired(trainer, epoch: int, metrics) -> None:
+        seconds = anchor.batch()
+        if epoch > 1:  # the first batch warms the workers up
+            pairs.append(seconds / metrics["time/collect_s"])
+
+    try:
+        history = train_online(config, source=source, callbacks=[paired]).history[1:]
+    finally:
+        anchor.close()
     collect = sum(row["time/collect_s"] for row in history)
     update = sum(row["time/update_s"] for row in history)
     frames = len(history) * config.algo.frames_per_batch
-    return {"loop": frames / (collect + update), "collect": frames / collect,
-            "collect_share": collect / (collect + update), "update_share": update / (collect + update)}
+    return {"loop": frames / (collect + update), "collect": frames / collect, "paired": statistics.median(pairs),
+            "pairs": pairs, "collect_share": collect / (collect + update), "update_share": update / (collect + update)}
+
+
+class GymnasiumLoop:
+    """The anchor: a plain `SyncVectorEnv` loop of `algo.num_envs` envs with the same policy
+    network and episode starts as the training env, stepped one batch at a time."""
+
+    def __init__(self, config, source) -> None:
+        import gymnasium
+        import numpy as np
+        import torch
+        from tensordict import TensorDict
+
+        from manipagents.envs.curriculum import draw_start
+        from manipagents.trainers.offline import build_parts
+        from manipagents.trainers.online import _episode_length, _probe_spec, make_curriculum
+
+        algo = self.algo = config.algo
+        self.policy = build_parts(config, _probe_spec(config), source, torch.device("cpu")).policy
+        curriculum = make_curriculum(config, source)
+        clusters = [] if curriculum is None else list(curriculum.clusters.values())
+        eps = 1.0 if curriculum is None else curriculum.eps
+
+        class CurriculumStarts(gymnasium.Wrapper):
+            """Plain resets (the vector env's autoresets included) start where the training env's do."""
+
+            def __init__(self, env, seed: int) -> None:
+                super().__init__(env)
+                self.rng = np.random.default_rng(seed)
+
+            def reset(self, *, seed=None, options=None):
+                start = draw_start(self.rng, clusters, eps) if options is None else None
+                return self.env.reset(seed=seed, options=options if start is None else {"state": start})
+
+        def make(i: int):
+            return lambda: CurriculumStarts(gymnasium.make(
+                "manipagents/Lift-v0", max_episode_steps=_episode_length(config), reward=algo.reward,
+                extra_obs=("privileged",), terminate_on_success=False,
+            ), seed=i)
+
+        n = algo.num_envs
+        self.envs = gymnasium.vector.SyncVectorEnv([make(i) for i in range(n)])
+        self.obs, _ = self.envs.reset(seed=0)
+        self.memory = TensorDict({key: spec.zero().expand(n, *spec.shape).clone()  # the recurrent state, zero at the start
+                                  for primer in self.policy.make_tensordict_primer().transforms
+                                  for key, spec in primer.primers.items()}, [n])
+        self.is_init = torch.ones(n, 1, dtype=torch.bool)
+
+    def batch(self) -> float:
+        """Step one batch (`algo.window` steps of every env); return its seconds."""
+        import numpy as np
+        import torch
+        from tensordict import TensorDict
+
+        n = self.algo.num_envs
+        start = time.perf_counter()
+        with torch.no_grad():
+            for _ in range(self.algo.window):
+                td = TensorDict({("observation", k): torch.from_numpy(np.asarray(v, dtype=np.float32))
+                                 for k, v in self.obs.items()}, [n])
+                td.update(self.memory)
+                td.set("is_init", self.is_init)
+                td = self.policy(td)
+                self.obs, _, terminated, truncated, _ = self.envs.step(td.get("action").numpy())
+                self.is_init = torch.from_numpy(terminated | truncated).unsqueeze(-1)
+                self.memory = td.get("next").select(*self.memory.keys())
+        return time.perf_counter() - start
+
+    def close(self) -> None:
+        self.envs.close()
 
 
 def gymnasium_loop(config, source, batches: int) -> float:
-    """Collected frames/s of a plain `SyncVectorEnv` loop with the same policy network and
-    episode starts (first batch untimed)."""
-    import gymnasium
-    import numpy as np
-    import torch
-    from tensordict import TensorDict
-
-    from manipagents.envs.curriculum import draw_start
-    from manipagents.trainers.offline import build_parts
-    from manipagents.trainers.online import _episode_length, _probe_spec, make_curriculum
-
-    algo = config.algo
-    parts = build_parts(config, _probe_spec(config), source, torch.device("cpu"))
-    policy = parts.policy
-    curriculum = make_curriculum(config, source)
-    clusters = [] if curriculum is None else list(curriculum.clusters.values())
-    eps = 1.0 if curriculum is None else curriculum.eps
-
-    class CurriculumStarts(gymnasium.Wrapper):
-        """Plain resets (the vector env's autoresets included) start where the training env's do."""
-
-        def __init__(self, env, seed: int) -> None:
-            super().__init__(env)
-            self.rng = np.random.default_rng(seed)
-
-        def reset(self, *, seed=None, options=None):
-            start = draw_start(self.rng, clusters, eps) if options is None else None
-            return self.env.reset(seed=seed, options=options if start is None else {"state": start})
-
-    def make(i: int):
-        return lambda: CurriculumStarts(gymnasium.make(
-            "manipagents/Lift-v0", max_episode_steps=_episode_length(config), reward=algo.reward,
-            extra_obs=("privileged",), terminate_on_success=False,
-        ), seed=i)
-
-    n = algo.num_envs
-    envs = gymnasium.vector.SyncVectorEnv([make(i) for i in range(n)])
-    obs, _ = envs.reset(seed=0)
-    memory = TensorDict({key: spec.zero().expand(n, *spec.shape).clone()  # the recurrent state, zero at the start
-                         for primer in policy.make_tensordict_primer().transforms for key, spec in primer.primers.items()}, [n])
-    is_init = torch.ones(n, 1, dtype=torch.bool)
-    start = None
-    with torch.no_grad():
-        for batch in range(batches):
-            if batch == 1:
-                start = time.perf_counter()
-            for _ in range(algo.window):
-                td = TensorDict({("observation", k): torch.from_numpy(np.asarray(v, dtype=np.float32))
-                                 for k, v in obs.items()}, [n])
-                td.update(memory)
-                td.set("is_init", is_init)
-                td = policy(td)
-                obs, _, terminated, truncated, _ = envs.step(td.get("action").numpy())
-                is_init = torch.from_numpy(terminated | truncated).unsqueeze(-1)
-                memory = td.get("next").select(*memory.keys())
-    envs.close()
-    return (batches - 1) * algo.frames_per_batch / (time.perf_counter() - start)
+    """Collected frames/s of `batches` anchor batches (the first untimed), in a fresh `GymnasiumLoop`."""
+    anchor = GymnasiumLoop(config, source)
+    try:
+        anchor.batch()
+        seconds = sum(anchor.batch() for _ in range(batches - 1))
+    finally:
+        anchor.close()
+    return (batches - 1) * config.algo.frames_per_batch / seconds
 
 
 def header(args: argparse.Namespace) -> list[str]:
@@ -195,7 +234,8 @@ def main() -> None:
                 runs[backend, workers].append(result)
                 before = after
     median = statistics.median
-    results = {row: {key: median(r[key] for r in rounds) for key in rounds[0]} for row, rounds in runs.items()}
+    results = {row: {key: median(r[key] for r in rounds) for key in rounds[0] if key != "pairs"}
+               for row, rounds in runs.items()}
     anchor = median(anchors)
     layout = ("envs split between the workers" if args.envs_per_worker is None
               else f"{args.envs_per_worker} envs per worker, the anchor steps {args.envs_per_worker}")
@@ -204,18 +244,25 @@ def main() -> None:
         f"GAIL + PPO on Lift ({config.algo.num_envs} envs x {config.algo.window} steps per batch, {layout}, "
         f"{config.algo.ppo_updates} PPO + {config.algo.discriminator_updates} discriminator updates per batch, "
         f"{args.batches - 1} timed batches per row and round, {args.rounds} rounds; medians over rounds)",
-        f"{'row':34s} {'frames/s':>9s} {'ratio':>6s} {'collect frames/s':>17s} {'ratio':>6s} {'collect':>8s} {'update':>7s}"
-        "  collect ratio per round",
-        f"{'gymnasium SyncVectorEnv + policy':34s} {anchor:9.1f} {1.0:6.2f} {anchor:17.1f} {1.0:6.2f} {1.0:8.0%} {0.0:7.0%}"
-        f"  anchor runs' frames/s {min(anchors):.0f}-{max(anchors):.0f}",
+        f"{'row':34s} {'frames/s':>9s} {'ratio':>6s} {'collect frames/s':>17s} {'ratio':>6s} {'paired':>7s} {'collect':>8s}"
+        f" {'update':>7s}  collect ratio per round",
+        f"{'gymnasium SyncVectorEnv + policy':34s} {anchor:9.1f} {1.0:6.2f} {anchor:17.1f} {1.0:6.2f} {1.0:7.2f} {1.0:8.0%}"
+        f" {0.0:7.0%}  anchor runs' frames/s {min(anchors):.0f}-{max(anchors):.0f}",
     ]
     for (backend, workers), r in results.items():
         per_round = " ".join(f"{run['collect_ratio']:.2f}" for run in runs[backend, workers])
+        pairs = [pair for run in runs[backend, workers] for pair in run["pairs"]]
         table.append(
             f"{f'{backend}, {workers} worker' + ('s' if workers > 1 else ''):34s} {r['loop']:9.1f} {r['loop_ratio']:6.2f} "
-            f"{r['collect']:17.1f} {r['collect_ratio']:6.2f} {r['collect_share']:8.0%} {r['update_share']:7.0%}  {per_round}"
+            f"{r['collect']:17.1f} {r['collect_ratio']:6.2f} {statistics.median(pairs):7.2f} {r['collect_share']:8.0%} "
+            f"{r['update_share']:7.0%}  {per_round}"
         )
-    table.append("ratios: over the mean of the two anchor runs around the row; collect / update: shares of the training loop's wall time")
+        quartiles = statistics.quantiles(pairs, n=4)
+        table.append(f"{'':34s} paired: {len(pairs)} batches, quartiles {quartiles[0]:.2f} / {quartiles[1]:.2f} / "
+                     f"{quartiles[2]:.2f}, {sum(p >= 0.85 for p in pairs)} of them at 0.85 or more")
+    table.append("ratios: over the mean of the two anchor runs around the row; paired: median over every timed batch of "
+                 "all rounds of the anchor batch run right after it (its seconds over the batch's collection seconds); "
+                 "collect / update: shares of the training loop's wall time")
     for backend in ("multiprocess", "ray"):
         if (backend, 1) in results and (backend, 2) in results:
             one, two = results[backend, 1], results[backend, 2]

@@ -469,8 +469,12 @@ def test_training_checkpoints_reports_and_resumes(demos, tmp_path, capsys):
         "algo.total_frames=60", "eval.every_epochs=2", f"output_dir={tmp_path}", f"dataset={demos.root}",
         "train.checkpoint_every=1",
     )
-    result = train_online(config, source=demos)
+    called = []  # (epoch, frames the trainer has collected, the batch's metrics) at every callback
+    result = train_online(config, source=demos, callbacks=[lambda t, epoch, m: called.append((epoch, t.frames, dict(m)))])
     run = result.run_dir
+    assert [(epoch, frames) for epoch, frames, _ in called] == [(1, 20), (2, 40), (3, 60)]
+    # after the batch's updates, evaluation and logging: the logged rows are the callbacks' metrics
+    assert [{"epoch": float(epoch), **metrics} for epoch, _, metrics in called] == result.history
     out = capsys.readouterr().out
     assert "best checkpoint: batch" in out and "success rate" in out
     assert [row["epoch"] for row in result.history] == [1.0, 2.0, 3.0]
@@ -489,7 +493,10 @@ def test_training_checkpoints_reports_and_resumes(demos, tmp_path, capsys):
         assert env.rollout(3, loaded.policy)["action"].shape == (3, 7)
     env.close()
 
-    resumed = resume_online(run, overrides=["algo.total_frames=100"], source=demos)
+    epochs = []
+    resumed = resume_online(run, overrides=["algo.total_frames=100"], source=demos,
+                            callbacks=[lambda t, epoch, m: epochs.append(epoch)])
+    assert epochs == [4, 5]
     assert [row["epoch"] for row in resumed.history] == [1.0, 2.0, 3.0, 4.0, 5.0]
     assert resumed.history[:3] == result.history
     assert load_checkpoint(run / "checkpoints" / "last.pt")["step"] == 100

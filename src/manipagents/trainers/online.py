@@ -76,6 +76,8 @@ __all__ = [
 ]
 
 EnvFactory = Callable[[], EnvBase]
+#: called as `callback(trainer, epoch, metrics)` after every collected batch (its updates, logging and checkpoint)
+BatchCallback = Callable[["OnlineTrainer", int, Mapping[str, float]], None]
 
 
 # --------------------------------------------------------------------------- envs and data
@@ -383,6 +385,7 @@ class OnlineTrainer:
         run_dir: where checkpoints, logs, plots and videos go (None: nothing is written).
         logger: per-batch metrics.
         generators: sampler generators checkpointed with the RNG states.
+        callbacks: called as `callback(trainer, epoch, metrics)` after every batch.
     """
 
     def __init__(
@@ -396,6 +399,7 @@ class OnlineTrainer:
         run_dir: Path | None = None,
         logger: RunLogger | None = None,
         generators: Mapping[str, torch.Generator] | None = None,
+        callbacks: Sequence[BatchCallback] = (),
     ) -> None:
         self.config = config
         self.algo: GAILPPOConfig = config.algo
@@ -407,6 +411,7 @@ class OnlineTrainer:
         self.run_dir = run_dir
         self.logger = logger or RunLogger(None)
         self.generators = dict(generators or {})
+        self.callbacks = list(callbacks)
         self.groups = {group.name: group for group in parts.optimizers}
         self.selection = PolicySelection()
         self.tracker = EpisodeTracker(self.algo.num_envs)
@@ -533,6 +538,8 @@ class OnlineTrainer:
         self.logger.log_epoch(self.epoch, metrics)
         self.save(tags)
         bar.update(self.algo.frames_per_batch)
+        for callback in self.callbacks:
+            callback(self, self.epoch, metrics)
 
     # ------------------------------------------------------------------ evaluation
 
@@ -694,6 +701,7 @@ def train_online(
     source: Any = None,
     checkpoint: Mapping[str, Any] | None = None,
     run_dir: str | Path | None = None,
+    callbacks: Sequence[BatchCallback] = (),
 ) -> TrainResult:
     """Train `config` (`algorithm="gail_ppo"`) online: envs → collector → PPO / GAIL updates → rollouts → checkpoints.
 
@@ -702,6 +710,7 @@ def train_online(
         source: the opened demonstrations (default: `load_lerobot(config.dataset)`).
         checkpoint: a loaded checkpoint to continue from (see `resume_online`).
         run_dir: the run folder (default: a new `output_dir/run_name/<timestamp>`).
+        callbacks: called as `callback(trainer, epoch, metrics)` after every collected batch.
     """
     _, device = training_device(config)
     if device.type != "cpu":
@@ -726,7 +735,7 @@ def train_online(
         start_run_record(folder, config, source, resumed=checkpoint is not None)
     trainer = OnlineTrainer(
         config, parts, spec, demonstrations=demonstrations, factories=factories, run_dir=folder, logger=logger,
-        generators={"demonstrations": demonstrations.sampler.generator},
+        generators={"demonstrations": demonstrations.sampler.generator}, callbacks=callbacks,
     )
     if checkpoint is not None:
         trainer.load_state_dict(checkpoint)
@@ -752,11 +761,13 @@ def _check_envs(factories: _Factories, spec: DataSpec) -> None:
             env.close()
 
 
-def resume_online(run: str | Path, *, overrides: Sequence[str] = (), source: Any = None) -> TrainResult:
+def resume_online(
+    run: str | Path, *, overrides: Sequence[str] = (), source: Any = None, callbacks: Sequence[BatchCallback] = ()
+) -> TrainResult:
     """Continue an interrupted online run from its `last` checkpoint (`overrides` on top of its config,
-    e.g. `algo.total_frames=2000000` to train longer)."""
+    e.g. `algo.total_frames=2000000` to train longer; `callbacks` as in `train_online`)."""
     run = Path(run)
     path = run / "checkpoints" / "last.pt" if run.is_dir() else run
     payload = load_checkpoint(path)
     config = apply_overrides(config_from_dict(payload["config"]), overrides)
-    return train_online(config, source=source, checkpoint=payload, run_dir=path.parent.parent)
+    return train_online(config, source=source, checkpoint=payload, run_dir=path.parent.parent, callbacks=callbacks)
