@@ -49,7 +49,8 @@ presets' sizes (BCQ 100, CQL 1024) unless ``--batch-size`` is given. Methods run
 alternating rounds of ``--steps`` steps on pinned threads; per-step medians
 (wall-clock and process CPU time, which stays meaningful on a shared machine with one
 thread) and the ratios are printed.
-Run with ``python benchmarks/algorithm_throughput.py [--algorithms hbc iris bcq cql bc_rnn_image] [--threads 2] [--rounds 7]``.
+Run with ``python benchmarks/algorithm_throughput.py [--algorithms hbc iris bcq cql bc_rnn_image] [--threads 2] [--rounds 7]
+[--out benchmarks/results/algorithm_throughput-DATE.txt]``.
 """
 
 from __future__ import annotations
@@ -58,16 +59,20 @@ import argparse
 import copy
 import json
 import math
-import os
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from itertools import pairwise
+from pathlib import Path
 
 import torch
 from tensordict import TensorDict
 from torch import nn
 from torch.func import functional_call
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import recorded  # noqa: E402
 
 LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 OBS_DIM, ACTION_DIM = sum(LOW_DIM.values()), 7
@@ -625,14 +630,16 @@ def main() -> None:
     parser.add_argument("--seq-len", type=int, default=10, help="window length of HBC/IRIS batches")
     parser.add_argument("--algorithms", nargs="+", default=list(DATASETS), choices=list(DATASETS))
     parser.add_argument("--json", help="also write the results to this file")
+    parser.add_argument("--out", type=Path, help="also write the output, with its provenance header, to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
-    print(
-        f"torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}, "
-        f"load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())}, {args.threads} threads"
-    )
+    with recorded(args.out, extra=f"{args.threads} threads"):
+        run(args)
 
+
+def run(args: argparse.Namespace) -> None:
+    """Time every algorithm's methods in alternating rounds; print (and with `--json` write) the medians."""
     from manipagents.trainers import get_preset
     from manipagents.trainers.cores import cpu_bf16_unsupported_reason
 

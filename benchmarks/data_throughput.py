@@ -14,7 +14,8 @@ a robomimic hdf5 file, converted to LeRobot v3.0 by ``manipagents convert robomi
 
 An image variant (two 84x84 cameras stored as video, batch 16) compares ours with
 LeRobotDataset. Each method is timed in alternating rounds; the medians and ratios are
-printed. Run with ``python benchmarks/data_throughput.py [--episodes 200] [--rounds 5]``.
+printed. Run with ``python benchmarks/data_throughput.py [--episodes 200] [--rounds 5]
+[--out benchmarks/results/data_throughput-DATE.txt]``.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ import argparse
 import json
 import os
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -31,6 +33,9 @@ from pathlib import Path
 import h5py
 import numpy as np
 import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import recorded  # noqa: E402
 
 LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 CAMERAS = ("agentview_image", "robot0_eye_in_hand_image")
@@ -188,7 +193,10 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=1.0, help="time per method per round")
     parser.add_argument("--workers", type=int, default=2, help="extra LeRobot DataLoader worker count")
     parser.add_argument("--threads", type=int, default=1)
-    run(parser.parse_args())
+    parser.add_argument("--out", type=Path, help="also write the output, with its provenance header, to this file")
+    args = parser.parse_args()
+    with recorded(args.out, extra=f"{args.threads} threads"):
+        run(args)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ Medians over all rounds of all launches are printed.
   parameters with `inputs=`, then one flat all-reduce of all gradients per dtype).
 
 Run: `python benchmarks/distributed_throughput.py [--launches 2] [--rounds 3] [--steps 20]
-[--output benchmarks/results/distributed_throughput-DATE.txt]`.
+[--out benchmarks/results/distributed_throughput-DATE.txt]`.
 """
 
 from __future__ import annotations
@@ -40,7 +40,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import torch
@@ -218,7 +217,8 @@ def main() -> None:
     parser.add_argument("--launches", type=int, default=2, help="torchrun launches per model and process count")
     parser.add_argument("--rounds", type=int, default=3, help="timed rounds per launch")
     parser.add_argument("--steps", type=int, default=20, help="gradient steps per round")
-    parser.add_argument("--output", type=Path, help="also write the report (with provenance) to this file")
+    parser.add_argument("--out", "--output", dest="out", type=Path,
+                        help="also write the report (with provenance) to this file")
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     parser.add_argument("--preset", help=argparse.SUPPRESS)
     parser.add_argument("--data", type=Path, help=argparse.SUPPRESS)
@@ -229,17 +229,12 @@ def main() -> None:
         return worker(args)
 
     sys.path.insert(0, str(HERE))
+    from provenance import header_lines, load_average
     from train_throughput import write_dataset
 
     from manipagents.data import load_lerobot
 
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE, capture_output=True, text=True).stdout.strip()
-    lines = [
-        f"# python benchmarks/distributed_throughput.py {' '.join(sys.argv[1:])}",
-        f"# {datetime.now(timezone.utc):%Y-%m-%dT%H:%M:%SZ}, commit {commit or 'unknown'} (plus uncommitted changes if any); "
-        f"torch {torch.__version__}, gloo, 1 thread per process, {os.cpu_count()} CPUs",
-        f"cpu capability {torch.backends.cpu.get_cpu_capability()}, load average before {os.getloadavg()}",
-    ]
+    lines = header_lines(extra="gloo, 1 thread per process")
     print("\n".join(lines), flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="distributed_throughput_"))
     data, cache = write_dataset(tmp / "lift_synthetic"), tmp / "cache"
@@ -252,11 +247,11 @@ def main() -> None:
         block = report(model, one, two)
         print("\n".join(block), flush=True)
         lines += block
-    lines.append(f"\nload average after {os.getloadavg()}")
+    lines.append(f"\nload average at the end {load_average()}")
     print(lines[-1])
-    if args.output:
-        args.output.parent.mkdir(parents=True, exist_ok=True)
-        args.output.write_text("\n".join(lines) + "\n")
+    if args.out:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        args.out.write_text("\n".join(lines) + "\n")
 
 
 if __name__ == "__main__":

@@ -9,6 +9,7 @@ it runs in its own virtualenv: pass its interpreter with ``--robosuite-python`` 
 
     python benchmarks/env_throughput.py --robosuite-python robosuite-venv/bin/python
     python benchmarks/env_throughput.py --section torchrl   # only the TorchRL comparison
+    python benchmarks/env_throughput.py --section torchrl --out benchmarks/results/env_throughput-torchrl-DATE.txt
 
 Rows: ours (gymnasium API, low-dim, random actions and proficient scripted grasps; two
 84x84 cameras), dm_control ``lift_brick_features`` (the ``manipulation`` suite's raw
@@ -49,12 +50,16 @@ import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import recorded  # noqa: E402
 
 #: steps per episode of every row of the TorchRL section
 EPISODE = 100
@@ -354,17 +359,15 @@ def main(argv: list[str] | None = None) -> dict:
                         help="python of a virtualenv with robosuite 1.5.2 and mujoco<4")
     parser.add_argument("--robosuite-camera", action="store_true", help="also time robosuite with one camera")
     parser.add_argument("--json", help="write the figures to this file")
+    parser.add_argument("--out", type=Path, help="also write the output, with its provenance header, to this file")
     args = parser.parse_args(argv)
     os.sched_setaffinity(0, {args.core})
-    import torch
-
-    print(f"cpu capability {torch.backends.cpu.get_cpu_capability()}, load average {os.getloadavg()}", flush=True)
     results: dict = {}
-    if args.section in ("all", "anchors"):
-        results["anchors"] = anchors(args)
-    if args.section in ("all", "torchrl"):
-        results["torchrl"] = torchrl_path(args.steps, args.repeats, args.batch_sizes)
-    print(f"load average at the end {os.getloadavg()}")
+    with recorded(args.out, extra=f"pinned to core {args.core}, 1 thread"):
+        if args.section in ("all", "anchors"):
+            results["anchors"] = anchors(args)
+        if args.section in ("all", "torchrl"):
+            results["torchrl"] = torchrl_path(args.steps, args.repeats, args.batch_sizes)
     if args.json:
         with open(args.json, "w") as f:
             json.dump(results, f, indent=2)

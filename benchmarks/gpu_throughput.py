@@ -29,13 +29,13 @@ step and robomimic for a few steps on the CPU with small batches (a check that i
 not a measurement; the compiled step is left out there, as inductor's C++ compilation
 takes minutes per model on a small CPU).
 
-Run: `python benchmarks/gpu_throughput.py [--rounds 5] [--steps 20] [--models bc_rnn bc_rnn_image bcq]`.
+Run: `python benchmarks/gpu_throughput.py [--rounds 5] [--steps 20] [--models bc_rnn bc_rnn_image bcq]
+[--out benchmarks/results/gpu_throughput-DATE.txt]`.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import shutil
 import statistics
 import subprocess
@@ -49,7 +49,7 @@ from pathlib import Path
 import torch
 from tensordict import TensorDict
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from algorithm_throughput import (  # noqa: E402
     ACTION_DIM,
     CAMERAS,
@@ -59,6 +59,7 @@ from algorithm_throughput import (  # noqa: E402
     robomimic_image_step,
     robomimic_step,
 )
+from provenance import recorded  # noqa: E402
 
 MODELS = {
     # name: (preset, observation, batch size on a GPU, on the CPU fallback)
@@ -210,14 +211,17 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=20, help="steps per method per round")
     parser.add_argument("--compile-mode", default="reduce-overhead", help="train.compile_mode of the compiled step")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (the CPU fallback)")
+    parser.add_argument("--out", type=Path, help="also write the output, with its provenance header, to this file")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     cuda = torch.cuda.is_available()
-    device = torch.device("cuda" if cuda else "cpu")
-    print(
-        f"torch {torch.__version__}, CPU capability {torch.backends.cpu.get_cpu_capability()}, "
-        f"load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())}"
-    )
+    with recorded(args.out, extra=f"{args.threads} threads" + (f", CUDA {torch.version.cuda}" if cuda else "")):
+        run(args, torch.device("cuda" if cuda else "cpu"))
+
+
+def run(args: argparse.Namespace, device: torch.device) -> None:
+    """Time every model's methods in alternating rounds on `device` (a few small steps on the CPU fallback)."""
+    cuda = device.type == "cuda"
     if cuda:
         print(f"device: {torch.cuda.get_device_name(device)}")
     else:

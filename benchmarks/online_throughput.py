@@ -39,12 +39,13 @@ from __future__ import annotations
 import argparse
 import os
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import header_lines, load_average  # noqa: E402
 
 for _var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -63,7 +64,7 @@ def parse_args() -> argparse.Namespace:
     parser.add_argument("--envs-per-worker", type=int, metavar="N",
                         help="weak scaling: every worker steps N envs (a batch holds workers x N); "
                              "default: the preset's envs split between the workers")
-    parser.add_argument("--out", type=Path, help="also write the output to this file")
+    parser.add_argument("--out", type=Path, help="also write the header and the table (not the trainer's messages) to this file")
     parser.add_argument("overrides", nargs="*", metavar="key=value",
                         help="overrides of the preset, read by both loops (e.g. algo.curriculum=false)")
     return parser.parse_args()
@@ -194,26 +195,12 @@ def gymnasium_loop(config, source, batches: int) -> float:
     return (batches - 1) * config.algo.frames_per_batch / seconds
 
 
-def header(args: argparse.Namespace) -> list[str]:
-    import torch
-    import torchrl
-
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    dirty = subprocess.run(["git", "status", "--porcelain"], capture_output=True, text=True).stdout.strip()
-    return [
-        f"# python {' '.join(sys.argv)}",
-        f"# {datetime.now(timezone.utc):%Y-%m-%dT%H:%M:%SZ}, commit {commit}{' plus uncommitted changes' if dirty else ''}; "
-        f"torch {torch.__version__}, torchrl {torchrl.__version__}, {os.cpu_count()} CPUs",
-        f"cpu capability {torch.backends.cpu.get_cpu_capability()}, load average {os.getloadavg()}",
-    ]
-
-
 def main() -> None:
     args = parse_args()
     from manipagents.data import load_lerobot
     from manipagents.envs.collect import cached_demonstrations
 
-    lines = header(args)
+    lines = header_lines(extra="1 thread per process")
     print("\n".join(lines), flush=True)
     source = load_lerobot(cached_demonstrations("Lift", "ph", args.episodes, seed=0))
     rows = [(b, w) for b, w in ROWS if b in args.backends]
@@ -270,9 +257,10 @@ def main() -> None:
                 f"scaling efficiency {backend}: loop {two['loop'] / (2 * one['loop']):.2f}, "
                 f"collection {two['collect'] / (2 * one['collect']):.2f} (2 workers' rate / 2 x 1 worker's)"
             )
-    table.append(f"load average at the end {os.getloadavg()}")
+    table.append(f"load average at the end {load_average()}")
     print("\n".join(table))
     if args.out is not None:
+        args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text("\n".join(lines + table) + "\n")
 
 

@@ -34,8 +34,9 @@ The data-loading share is ``buffer.sample()`` time over the time of ours + sampl
 saves over ``nn.LSTM``. Medians over rounds are printed (wall clock, and process CPU time
 which is less sensitive to other load on the machine).
 
-Run: ``python benchmarks/train_throughput.py [--threads 2] [--rounds 5] [--device cpu]``
-(robomimic is imported if installed: ``pip install robomimic==0.3.0 six``).
+Run: ``python benchmarks/train_throughput.py [--threads 2] [--rounds 5] [--device cpu]
+[--out benchmarks/results/train_throughput-DATE.txt]`` (robomimic is imported if
+installed: ``pip install robomimic==0.3.0 six``).
 """
 
 from __future__ import annotations
@@ -43,8 +44,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import statistics
+import sys
 import tempfile
 import time
 from collections import OrderedDict
@@ -54,6 +55,9 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from provenance import recorded  # noqa: E402
 
 LOW_DIM = {"robot0_eef_pos": 3, "robot0_eef_quat": 4, "robot0_gripper_qpos": 2, "object": 10}
 OBS_DIM = sum(LOW_DIM.values())
@@ -236,12 +240,19 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--models", nargs="+", default=list(MODELS), choices=list(MODELS))
     parser.add_argument("--json", type=Path, help="also write the medians to this file")
+    parser.add_argument("--out", type=Path, help="also write the output, with its provenance header, to this file")
     parser.add_argument("--no-compiled", action="store_true", help="leave out the compiled step (train.compile=true)")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    with recorded(args.out, extra=f"{args.threads} threads, device {device}"):
+        run(args, device)
 
+
+def run(args: argparse.Namespace, device: torch.device) -> None:
+    """Time every model's methods in alternating rounds; print (and with `--json` write) the medians."""
     from manipagents.data import load_lerobot
+    from manipagents.trainers.cores import cpu_bf16_unsupported_reason
 
     tmp = Path(tempfile.mkdtemp(prefix="train_throughput_"))
     source = load_lerobot(write_dataset(tmp / "lift_synthetic"), cache_dir=tmp / "cache")
@@ -253,17 +264,11 @@ def main() -> None:
         have_robomimic = False
         print("robomimic is not installed: comparing with the bare step only")
 
-    print(
-        f"torch {torch.__version__}, {args.threads} threads, device {device}, {source.num_frames} frames, "
-        f"CPU capability {torch.backends.cpu.get_cpu_capability()}, "
-        f"load average {' / '.join(f'{x:.2f}' for x in os.getloadavg())}"
-    )
-    from manipagents.trainers.cores import cpu_bf16_unsupported_reason
-
+    print(f"dataset: {source.num_frames} frames")
     bf16 = device.type != "cpu" or cpu_bf16_unsupported_reason() is None
     if not bf16:
         print(f"bf16: unsupported on this CPU ({torch.backends.cpu.get_cpu_capability()})")
-    results, lines = {}, []
+    results = {}
     for model in args.models:
         spec = MODELS[model]
         step, sampled_step, sample = ours(source, spec["preset"], device)
@@ -277,7 +282,6 @@ def main() -> None:
         methods["bare"] = bare_step(spec["rnn"], device)
         methods["data"] = sample
         results[model] = measure(methods, args.steps or spec["steps"], args.rounds, device)
-        lines += report(model, results[model])
         print("\n".join(report(model, results[model])), flush=True)
     if args.json:
         args.json.write_text(json.dumps({"threads": args.threads, "device": str(device), "torch": torch.__version__, "results": results}, indent=2))
