@@ -26,7 +26,10 @@ more than the two loops differ on a shared machine, so each row is also paired b
 batch: after every batch of the training loop (its updates and logging done, through
 `train_online(callbacks=...)`) one anchor batch of as many frames runs, and the `paired`
 column is the median, over every timed batch of every round, of the anchor batch's
-seconds over that batch's collection seconds.
+seconds over that batch's collection seconds. A control row checks that design on
+itself every round: a second anchor loop in place of the training loop, with an update
+phase as long as the first row's between its batches; its paired ratios centre on 1
+when the design favours neither side.
 
     python benchmarks/online_throughput.py                     # ~5 minutes on 2 cores
     python benchmarks/online_throughput.py --rounds 5 --out benchmarks/results/online_throughput-DATE.txt
@@ -112,7 +115,33 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
     update = sum(row["time/update_s"] for row in history)
     frames = len(history) * config.algo.frames_per_batch
     return {"loop": frames / (collect + update), "collect": frames / collect, "paired": statistics.median(pairs),
-            "pairs": pairs, "collect_share": collect / (collect + update), "update_share": update / (collect + update)}
+            "pairs": pairs, "collect_share": collect / (collect + update), "update_share": update / (collect + update),
+            "update_s": update / len(history)}
+
+
+def control_pairs(config, source, batches: int, update_seconds: float) -> list[float]:
+    """The paired design checked on itself: a second `GymnasiumLoop` in place of the training loop,
+    and between its batches an update phase of `update_seconds` (Adam steps of a small MLP), as the
+    trainer's updates run between its batches; its ratios should centre on 1."""
+    import torch
+
+    ours, anchor = GymnasiumLoop(config, source), GymnasiumLoop(config, source)
+    net = torch.nn.Sequential(torch.nn.Linear(64, 256), torch.nn.Tanh(), torch.nn.Linear(256, 1))
+    optimizer, x = torch.optim.Adam(net.parameters()), torch.randn(config.algo.frames_per_batch, 64)
+    pairs = []
+    try:
+        ours.batch(), anchor.batch()  # warm-up
+        for _ in range(batches - 1):
+            seconds = ours.batch()
+            start = time.perf_counter()
+            while time.perf_counter() - start < update_seconds:
+                optimizer.zero_grad()
+                net(x).square().mean().backward()
+                optimizer.step()
+            pairs.append(anchor.batch() / seconds)
+    finally:
+        ours.close(), anchor.close()
+    return pairs
 
 
 class GymnasiumLoop:
@@ -206,6 +235,7 @@ def main() -> None:
     rows = [(b, w) for b, w in ROWS if b in args.backends]
     anchors: list[float] = []
     runs: dict[tuple[str, int], list[dict[str, float]]] = {row: [] for row in rows}
+    control: list[float] = []
     with tempfile.TemporaryDirectory() as out:
         config = base_config(source.root, Path(out), args.batches, args.envs_per_worker, args.overrides)
         for _ in range(args.rounds):  # every row between two anchor runs: its ratio is over their mean
@@ -220,6 +250,8 @@ def main() -> None:
                 result["loop_ratio"] = result["loop"] / reference
                 runs[backend, workers].append(result)
                 before = after
+            first = runs[rows[0]][-1]
+            control += control_pairs(config, source, args.batches, first["update_s"])
     median = statistics.median
     results = {row: {key: median(r[key] for r in rounds) for key in rounds[0] if key != "pairs"}
                for row, rounds in runs.items()}
@@ -247,6 +279,10 @@ def main() -> None:
         quartiles = statistics.quantiles(pairs, n=4)
         table.append(f"{'':34s} paired: {len(pairs)} batches, quartiles {quartiles[0]:.2f} / {quartiles[1]:.2f} / "
                      f"{quartiles[2]:.2f}, {sum(p >= 0.85 for p in pairs)} of them at 0.85 or more")
+    quartiles = statistics.quantiles(control, n=4)
+    table.append(f"{'control: anchor paired with itself':34s} paired {statistics.median(control):.2f}: {len(control)} batches, "
+                 f"quartiles {quartiles[0]:.2f} / {quartiles[1]:.2f} / {quartiles[2]:.2f} (a second anchor loop in place of "
+                 f"the training loop, an update phase as long as the {rows[0][0]} row's between its batches)")
     table.append("ratios: over the mean of the two anchor runs around the row; paired: median over every timed batch of "
                  "all rounds of the anchor batch run right after it (its seconds over the batch's collection seconds); "
                  "collect / update: shares of the training loop's wall time")
