@@ -26,19 +26,19 @@ def pytest_collection_modifyitems(config, items):
 
     A test module is one group, so its module-scoped fixtures (datasets, trained runs, a Ray
     instance) are built once, on one worker. The learning tests, most of the suite's time, are a
-    group each (the GAIL + PPO tests one together: they share a trained pair) and come first, the
-    longest (GAIL + PPO, six runs) first of all, so that the workers finish together instead of
-    one of them ending alone on a long group.
+    group each and come first, the two GAIL + PPO tests (three runs' time each: they share their
+    RL-only runs through `test_learning.shared_run`) first of all, so that the workers start on
+    the longest tests together and finish together instead of one of them ending alone on a long
+    group.
     """
     order = {}
     for item in items:
         path = item.nodeid.split("::")[0]
         if path != LEARNING_TESTS:
             group, order[item.nodeid] = path, 2
-        elif "lift_gail_ppo" in item.fixturenames:
-            group, order[item.nodeid] = f"{path}::gail_ppo", 0  # the longest group: six runs
         else:
-            group, order[item.nodeid] = item.nodeid, 1
+            gail_ppo = "lift_ph_30" in item.fixturenames  # Zhu et al.'s 30 demonstrations
+            group, order[item.nodeid] = item.nodeid, 0 if gail_ppo else 1
         item.add_marker(pytest.mark.xdist_group(group))
     items.sort(key=lambda item: order[item.nodeid])  # stable: file order kept within each rank
 

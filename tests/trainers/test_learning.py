@@ -13,10 +13,14 @@ tests score the final weights' share of frames with the gripper within 10 cm of 
 from __future__ import annotations
 
 import functools
+import json
+import os
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
+from filelock import FileLock
 
 from manipagents.envs.rewards import LIFT_STAGES
 
@@ -298,10 +302,26 @@ def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0, *overrides: str) ->
 GAIL_PPO_SEEDS = (0, 1)
 
 
-@pytest.fixture(scope="module")
-def lift_gail_ppo(lift_ph_30, tmp_path_factory) -> list[dict[str, dict[str, float]]]:
-    out = tmp_path_factory.mktemp("gail_ppo")
-    return [gail_ppo_scores(lift_ph_30, out / f"s{seed}", seed) for seed in GAIL_PPO_SEEDS]
+def shared_run(tmp_path_factory, name: str, compute: Callable[[], dict[str, float]]) -> dict[str, float]:
+    """`compute()` once per test session, on whichever pytest-xdist worker asks first: its scores
+    are kept as `<name>.json` in the session's temporary root, which every worker shares, under a
+    file lock that the other workers wait on. So the two GAIL + PPO tests, each a group of its
+    own, run on two workers at once and still train the RL-only runs they both read only once."""
+    root = tmp_path_factory.getbasetemp()
+    folder = (root.parent if os.environ.get("PYTEST_XDIST_WORKER") else root) / "shared_runs"
+    folder.mkdir(exist_ok=True)
+    result = folder / f"{name}.json"
+    with FileLock(f"{result}.lock"):
+        if not result.is_file():
+            result.write_text(json.dumps(compute()))
+        return json.loads(result.read_text())
+
+
+def gail_ppo_variant(tmp_path_factory, dataset: Path, variant: str, seed: int) -> dict[str, float]:
+    """One seed's run of `variant` (`"full"`, lam 0.5; `"rl_only"`, lam 0), trained once per session."""
+    lam = {"full": 0.5, "rl_only": 0.0}[variant]
+    name = f"gail_ppo_{variant}_s{seed}"
+    return shared_run(tmp_path_factory, name, lambda: gail_ppo_run(dataset, tmp_path_factory.mktemp(name), seed, lam))
 
 
 def mean_near(runs: list[dict[str, float]]) -> float:
@@ -319,17 +339,18 @@ GAIL_PPO_NEAR_MARGIN = 0.1
 
 
 @pytest.mark.slow
-def test_the_hybrid_reward_keeps_the_gripper_at_the_cube_where_rl_only_does_not(lift_gail_ppo):
-    full = mean_near([runs["full"] for runs in lift_gail_ppo])
-    rl_only = mean_near([runs["rl_only"] for runs in lift_gail_ppo])
-    assert full >= rl_only + GAIL_PPO_NEAR_MARGIN, lift_gail_ppo
+def test_the_hybrid_reward_keeps_the_gripper_at_the_cube_where_rl_only_does_not(lift_ph_30, tmp_path_factory):
+    full = [gail_ppo_variant(tmp_path_factory, lift_ph_30, "full", seed) for seed in GAIL_PPO_SEEDS]
+    rl_only = [gail_ppo_variant(tmp_path_factory, lift_ph_30, "rl_only", seed) for seed in GAIL_PPO_SEEDS]
+    assert mean_near(full) >= mean_near(rl_only) + GAIL_PPO_NEAR_MARGIN, (full, rl_only)
 
 
 @pytest.mark.slow
-@pytest.mark.timeout(1800)
-def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_gail_ppo, lift_ph_30, ray_instance, tmp_path):
+@pytest.mark.timeout(5400)
+def test_two_ray_collector_workers_reach_the_learning_test_threshold_of_one(lift_ph_30, ray_instance, tmp_path, tmp_path_factory):
     # the same 16 envs, stepped by two Ray workers of 8 instead of one local collector
     two = [gail_ppo_run(lift_ph_30, tmp_path / f"s{seed}", seed, 0.5, "collector.backend=ray", "collector.num_workers=2")
            for seed in GAIL_PPO_SEEDS]
-    rl_only = mean_near([runs["rl_only"] for runs in lift_gail_ppo])
-    assert mean_near(two) >= rl_only + GAIL_PPO_NEAR_MARGIN, (two, lift_gail_ppo)
+    # the RL-only runs of the test above, in the other order: run beside it, each test trains one
+    rl_only = [gail_ppo_variant(tmp_path_factory, lift_ph_30, "rl_only", seed) for seed in reversed(GAIL_PPO_SEEDS)]
+    assert mean_near(two) >= mean_near(rl_only) + GAIL_PPO_NEAR_MARGIN, (two, rl_only)
