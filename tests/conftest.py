@@ -29,7 +29,8 @@ def pytest_collection_modifyitems(config, items):
     group each and come first, the two GAIL + PPO tests (three runs' time each: they share their
     RL-only runs through `test_learning.shared_run`) first of all, so that the workers start on
     the longest tests together and finish together instead of one of them ending alone on a long
-    group.
+    group. pytest-xdist hands the groups out in this order because of `--no-loadscope-reorder`
+    (`pyproject.toml`); by default it sends the groups with the most tests first.
     """
     order = {}
     for item in items:
