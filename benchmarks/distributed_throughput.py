@@ -229,13 +229,18 @@ def main() -> None:
         return worker(args)
 
     sys.path.insert(0, str(HERE))
-    from provenance import header_lines, load_average
+    from provenance import recorded
+
+    with recorded(args.out, extra="gloo, 1 thread per process"):
+        measure(args)
+
+
+def measure(args: argparse.Namespace) -> None:
+    """Alternate 1- and 2-process launches of every model; print each model's report."""
     from train_throughput import write_dataset
 
     from manipagents.data import load_lerobot
 
-    lines = header_lines(extra="gloo, 1 thread per process")
-    print("\n".join(lines), flush=True)
     tmp = Path(tempfile.mkdtemp(prefix="distributed_throughput_"))
     data, cache = write_dataset(tmp / "lift_synthetic"), tmp / "cache"
     load_lerobot(data, cache_dir=cache)  # converted once: the workers open the cached copy
@@ -244,14 +249,7 @@ def main() -> None:
         for _ in range(args.launches):  # alternate 1- and 2-process launches
             one.append(launch(1, preset, data, cache, args))
             two.append(launch(2, preset, data, cache, args))
-        block = report(model, one, two)
-        print("\n".join(block), flush=True)
-        lines += block
-    lines.append(f"\nload average at the end {load_average()}")
-    print(lines[-1])
-    if args.out:
-        args.out.parent.mkdir(parents=True, exist_ok=True)
-        args.out.write_text("\n".join(lines) + "\n")
+        print("\n".join(report(model, one, two)), flush=True)
 
 
 if __name__ == "__main__":

@@ -88,8 +88,8 @@ def base_config(dataset: Path, out: Path, batches: int, envs_per_worker: int | N
 def training_loop(config, source, backend: str, workers: int, envs_per_worker: int | None) -> dict[str, float]:
     """Frames/s and time shares of `train_online` on `backend` with `workers` workers (each with
     `envs_per_worker` envs, or the preset's envs split between them), and the paired collection
-    ratio: after every batch an anchor batch of as many frames runs, and each timed batch's ratio
-    is the anchor batch's seconds over the batch's collection seconds; the median of those."""
+    ratios: after every batch an anchor batch of as many frames runs, and each timed batch's ratio
+    is the anchor batch's seconds over the batch's collection seconds."""
     from manipagents.trainers import apply_overrides
     from manipagents.trainers.online import train_online
 
@@ -114,8 +114,7 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
     collect = sum(row["time/collect_s"] for row in history)
     update = sum(row["time/update_s"] for row in history)
     frames = len(history) * config.algo.frames_per_batch
-    return {"loop": frames / (collect + update), "collect": frames / collect, "paired": statistics.median(pairs),
-            "pairs": pairs, "collect_share": collect / (collect + update), "update_share": update / (collect + update),
+    return {"loop": frames / (collect + update), "collect": frames / collect, "pairs": pairs, "collect_share": collect / (collect + update), "update_share": update / (collect + update),
             "update_s": update / len(history)}
 
 
@@ -130,7 +129,8 @@ def control_pairs(config, source, batches: int, update_seconds: float) -> list[f
     optimizer, x = torch.optim.Adam(net.parameters()), torch.randn(config.algo.frames_per_batch, 64)
     pairs = []
     try:
-        ours.batch(), anchor.batch()  # warm-up
+        ours.batch()  # warm-up
+        anchor.batch()
         for _ in range(batches - 1):
             seconds = ours.batch()
             start = time.perf_counter()
@@ -140,7 +140,8 @@ def control_pairs(config, source, batches: int, update_seconds: float) -> list[f
                 optimizer.step()
             pairs.append(anchor.batch() / seconds)
     finally:
-        ours.close(), anchor.close()
+        ours.close()
+        anchor.close()
     return pairs
 
 
@@ -213,6 +214,12 @@ class GymnasiumLoop:
         self.envs.close()
 
 
+def spread(pairs: list[float]) -> str:
+    """How many paired ratios, and their quartiles."""
+    quartiles = statistics.quantiles(pairs, n=4)
+    return f"{len(pairs)} batches, quartiles {quartiles[0]:.2f} / {quartiles[1]:.2f} / {quartiles[2]:.2f}"
+
+
 def gymnasium_loop(config, source, batches: int) -> float:
     """Collected frames/s of `batches` anchor batches (the first untimed), in a fresh `GymnasiumLoop`."""
     anchor = GymnasiumLoop(config, source)
@@ -276,13 +283,10 @@ def main() -> None:
             f"{r['collect']:17.1f} {r['collect_ratio']:6.2f} {statistics.median(pairs):7.2f} {r['collect_share']:8.0%} "
             f"{r['update_share']:7.0%}  {per_round}"
         )
-        quartiles = statistics.quantiles(pairs, n=4)
-        table.append(f"{'':34s} paired: {len(pairs)} batches, quartiles {quartiles[0]:.2f} / {quartiles[1]:.2f} / "
-                     f"{quartiles[2]:.2f}, {sum(p >= 0.85 for p in pairs)} of them at 0.85 or more")
-    quartiles = statistics.quantiles(control, n=4)
-    table.append(f"{'control: anchor paired with itself':34s} paired {statistics.median(control):.2f}: {len(control)} batches, "
-                 f"quartiles {quartiles[0]:.2f} / {quartiles[1]:.2f} / {quartiles[2]:.2f} (a second anchor loop in place of "
-                 f"the training loop, an update phase as long as the {rows[0][0]} row's between its batches)")
+        table.append(f"{'':34s} paired: {spread(pairs)}, {sum(p >= 0.85 for p in pairs)} of them at 0.85 or more")
+    table.append(f"{'control: anchor paired with itself':34s} paired {statistics.median(control):.2f}: {spread(control)} "
+                 f"(a second anchor loop in place of the training loop, an update phase as long as the {rows[0][0]} "
+                 "row's between its batches)")
     table.append("ratios: over the mean of the two anchor runs around the row; paired: median over every timed batch of "
                  "all rounds of the anchor batch run right after it (its seconds over the batch's collection seconds); "
                  "collect / update: shares of the training loop's wall time")
