@@ -21,9 +21,10 @@ The TorchRL section times ``env.rollout(n, policy)`` and a ``Collector`` batch (
 online training, built with the online trainer's options), both with a policy that replays
 pre-drawn random actions as the gymnasium loop does, for ``make_env``
 with 1 and 8 envs and the batched ``ManipulationTorchEnv(num_envs=N)``, wrapped as ``make_env``
-wraps it (the env counts its steps and marks episode starts itself, ``horizon=``), plus the
-8-env Collector row under TorchRL's ``StepCounter`` + ``InitTracker`` instead (what that
-counting saves), against our gymnasium API: one env in a plain
+wraps it (the env counts its steps and marks episode starts itself, ``horizon=``; the
+``Collector`` is the online trainer's ``LocalCollector``), plus the 8-env Collector row under
+TorchRL's ``StepCounter`` + ``InitTracker`` instead (what that counting saves), against our
+gymnasium API: one env in a plain
 loop, and ``gymnasium.vector.SyncVectorEnv`` of as many envs as each TorchRL row steps (the
 "matched" ratio: the same physics work, so only the API differs; stepping N MuJoCo models
 in turn is itself slower per step than one, through either API). The "floor" rows run the
@@ -208,21 +209,20 @@ def _torchrl_runner(env, steps: int):
 
 
 def _collector_runner(env, steps: int):
-    """A timed batch of ``steps`` env frames from a TorchRL ``Collector`` built as the online trainer
-    builds its local one (``LOCAL_COLLECTOR_OPTIONS``: preallocated buffers, CPU, policy versions),
+    """A timed batch of ``steps`` env frames from the online trainer's local collector (``LocalCollector``
+    with ``LOCAL_COLLECTOR_OPTIONS``: preallocated buffers, CPU, policy versions tagged per batch),
     whose policy replays pre-drawn random actions."""
     import torch
-    from torchrl.collectors import Collector
 
-    from manipagents.trainers.collectors import LOCAL_COLLECTOR_OPTIONS
+    from manipagents.trainers.collectors import LOCAL_COLLECTOR_OPTIONS, LocalCollector
 
     num_envs = _num_envs(env)
     frames = steps // num_envs * num_envs
     actions = torch.rand(frames // num_envs, *env.action_spec.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
     env.set_seed(0)
     # the replaying policy has no parameters to find the device of: trusted to act on the CPU
-    collector = Collector(env, _ReplayPolicy(actions), frames_per_batch=frames, total_frames=-1, split_trajs=False,
-                          trust_policy=True, **LOCAL_COLLECTOR_OPTIONS)
+    collector = LocalCollector(env, _ReplayPolicy(actions), frames_per_batch=frames, total_frames=-1,
+                               split_trajs=False, trust_policy=True, **LOCAL_COLLECTOR_OPTIONS)
     batches = iter(collector)
     next(batches)  # warm-up: the first reset and the buffers
     return lambda: next(batches), frames

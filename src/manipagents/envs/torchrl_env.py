@@ -115,8 +115,6 @@ class ManipulationTorchEnv(EnvBase):
         self._tasks: list[ManipulationEnv] = [
             TASKS[self.task_name](**task_kwargs) for _ in range(num_envs or 1)
         ]
-        # numpy index of each task's row in the output arrays (the whole array when unbatched)
-        self._rows: list[Any] = [()] if num_envs is None else list(range(num_envs))
         self._randomizers = [
             None if domain_randomization is None
             else DomainRandomizer(t.model, t.data, domain_randomization)
@@ -199,13 +197,27 @@ class ManipulationTorchEnv(EnvBase):
         self._groups: dict[tuple[str, ...], list[tuple[str, str]]] = {}
         for name, key in self._keys.items():
             self._groups.setdefault(key[1:-1], []).append((key[-1], name))
+        # views of the arrays with one leading row per task (row 0 of an unbatched env is the whole array)
+        n = len(self._tasks)
+        self._task_numbers = np.arange(n)
+        self._task_obs = {name: a.reshape((n, *a.shape[len(b):])) for name, a in self._obs.items()}
+        self._task_out = {
+            name: getattr(self, f"_{name}").reshape(n, -1)
+            for name in ("state", "success", "stage", "reward", "terminated", "truncated", "step_count", "is_init")
+        }
 
-    def _write(self, row: Any, task: ManipulationEnv, obs: dict[str, np.ndarray], info: dict[str, Any]) -> None:
-        for name, value in obs.items():
-            self._obs[name][row] = value
-        task.get_state(out=self._state[row])
-        self._success[row] = info["success"]
-        self._stage[row] = info["stage"]
+    def _write(
+        self, tasks: slice | list[int], obs: Sequence[dict[str, np.ndarray]], infos: Sequence[dict[str, Any]]
+    ) -> None:
+        """Write the observations and infos of the tasks `tasks` selects (in that order) into their rows,
+        one assignment per output array, and read their simulator states."""
+        for name, rows in self._task_obs.items():
+            rows[tasks] = [o[name] for o in obs]
+        out = self._task_out
+        for i in self._task_numbers[tasks]:
+            self._tasks[i].get_state(out=out["state"][i])
+        out["success"][tasks, 0] = [info["success"] for info in infos]
+        out["stage"][tasks, 0] = [info["stage"] for info in infos]
 
     def _emit(
         self, terminated: np.ndarray, truncated: np.ndarray, reward: np.ndarray | None = None
@@ -243,13 +255,13 @@ class ManipulationTorchEnv(EnvBase):
         return td if self.device == _CPU else td.to(self.device)
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        actions = tensordict.get("action").detach().numpy(force=True)
-        for row, task in zip(self._rows, self._tasks):
-            obs, reward, terminated, truncated, info = task.step(actions[row])
-            self._write(row, task, obs, info)
-            self._reward[row] = reward
-            self._terminated[row] = terminated
-            self._truncated[row] = truncated
+        actions = tensordict.get("action").detach().numpy(force=True).reshape(len(self._tasks), -1)
+        obs, reward, terminated, truncated, infos = zip(*(task.step(a) for task, a in zip(self._tasks, actions)))
+        self._write(slice(None), obs, infos)
+        out = self._task_out
+        out["reward"][:, 0] = reward
+        out["terminated"][:, 0] = terminated
+        out["truncated"][:, 0] = truncated
         if self.horizon is not None:
             self._step_count += 1
             self._truncated |= self._step_count >= self.horizon
@@ -268,19 +280,20 @@ class ManipulationTorchEnv(EnvBase):
             raise TypeError(f"reset got unexpected keyword arguments {sorted(kwargs)}; it takes state=")
         states = self._requested_states(state, list_of_kwargs)
         mask = None if tensordict is None or not self.batch_size else tensordict.get("_reset", None)
-        rows = range(len(self._tasks)) if mask is None else mask.reshape(-1).nonzero().flatten().tolist()
+        tasks = self._task_numbers.tolist() if mask is None else mask.reshape(-1).nonzero().flatten().tolist()
         self._is_init[...] = False
-        for i in rows:
+        outputs = []
+        for i in tasks:
             start = states[i]
             if start is None:  # the demonstration curriculum (Zhu et al. Sec. III-B2), from task i's own generator
                 start = draw_start(self._curriculum_rngs[i], self._reset_clusters, self._random_reset_prob)
             if self._randomizers[i] is not None:
                 self._randomizers[i].randomize()
-            task = self._tasks[i]
-            obs, info = task.reset(options=None if start is None else {"state": start})
-            self._write(self._rows[i], task, obs, info)
-            self._step_count[self._rows[i]] = 0
-            self._is_init[self._rows[i]] = True
+            outputs.append(self._tasks[i].reset(options=None if start is None else {"state": start}))
+        if tasks:
+            self._write(tasks, *zip(*outputs))
+            self._task_out["step_count"][tasks] = 0
+            self._task_out["is_init"][tasks] = True
         return self._emit(self._not_done, self._not_done)
 
     def _requested_states(

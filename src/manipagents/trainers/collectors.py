@@ -21,7 +21,9 @@ before it builds them, so that a run's exploration noise is the same every time 
 with the same seed. Policy weights reach the workers through the collector's own
 `update_policy_weights_()` (shared module, pipes or Ray's object store), and every frame
 carries the number of pushes its worker had received when it acted
-(`("next", "policy_version")`, TorchRL's `track_policy_version`).
+(`("next", "policy_version")`: TorchRL's `track_policy_version` in the workers; the local
+collector, whose batches all come from the weights pushed last, tags each batch once,
+see `LocalCollector`).
 
 Ray is imported only when `backend="ray"` builds a collector.
 """
@@ -47,6 +49,7 @@ from .run_setup import derive_seed, seed_everything
 __all__ = [
     "CollectorWorkerError",
     "GatherWorkers",
+    "LocalCollector",
     "RayCollectorWorker",
     "collected_batches",
     "make_collector",
@@ -62,9 +65,10 @@ COLLECTOR_DEVICE = torch.device("cpu")
 #: the collectors of this machine's backends (local, multiprocess): steps written into a
 #: preallocated batch, every frame tagged with the policy version it was collected with
 BUFFERED_COLLECTOR_OPTIONS = {"device": COLLECTOR_DEVICE, "use_buffers": True, "track_policy_version": True}
-#: the local `Collector`: the same without trajectory ids (nothing reads them; the
-#: multiprocess collector joins its workers' batches by them)
-LOCAL_COLLECTOR_OPTIONS = {**BUFFERED_COLLECTOR_OPTIONS, "track_traj_ids": False}
+#: the local collector: the same without trajectory ids (nothing reads them; the
+#: multiprocess collector joins its workers' batches by them) and with the version tagged per
+#: batch (`LocalCollector`)
+LOCAL_COLLECTOR_OPTIONS = {**BUFFERED_COLLECTOR_OPTIONS, "track_traj_ids": False, "track_policy_version": False}
 RAY_INSTALL_HINT = 'pip install -e ".[distributed]"'
 
 
@@ -142,6 +146,34 @@ class GatherWorkers:
         return batch if self.postproc is None else self.postproc(batch)
 
 
+class LocalCollector(Collector):
+    """TorchRL's `Collector` in the learner's process, tagging every batch with the policy version once.
+
+    Each of its batches is collected with the weights pushed last, so every frame's
+    `("next", "policy_version")` is the number of `update_policy_weights_()` calls so far,
+    what `track_policy_version=True` writes. That option would write it at every env step
+    through a `PolicyVersion` transform, and so step the env inside a `TransformedEnv`,
+    whose TensorDict clone and transform calls at every step cost more than the tag.
+    Build it with `LOCAL_COLLECTOR_OPTIONS` (no `track_policy_version`).
+    """
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        self.pushes = 0
+        super().__init__(*args, post_collect_hook=self._tag_version, **kwargs)
+
+    def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
+        super().update_policy_weights_(*args, **kwargs)
+        self.pushes += 1
+
+    @property
+    def policy_version(self) -> int:
+        """Weight pushes so far: the version of the policy the next batch is collected with."""
+        return self.pushes
+
+    def _tag_version(self, batch: TensorDictBase) -> None:
+        batch.set(POLICY_VERSION_KEY, torch.full(batch.shape, self.pushes, dtype=torch.int64, device=batch.device))
+
+
 class RayCollectorWorker(Collector):
     """The `Collector` each Ray actor runs; its short name prefixes the worker's log lines."""
 
@@ -190,7 +222,7 @@ def make_collector(
         collector = _ray_collector(config.collector, factories, policy, common)
     else:
         kind, envs, options = (
-            (Collector, factories[0], LOCAL_COLLECTOR_OPTIONS) if backend == "local"
+            (LocalCollector, factories[0], LOCAL_COLLECTOR_OPTIONS) if backend == "local"
             else (MultiSyncCollector, factories, BUFFERED_COLLECTOR_OPTIONS)
         )
         # steps are written into a preallocated batch (cloned for every batch it yields); building it
