@@ -24,12 +24,15 @@ and its anchor alike; the table gives the medians over `--rounds` rounds, with t
 per-round collection ratios beside them. The machine's speed also moves within a row, by
 more than the two loops differ on a shared machine, so each row is also paired batch by
 batch: after every batch of the training loop (its updates and logging done, through
-`train_online(callbacks=...)`) one anchor batch of as many frames runs, and the `paired`
-column is the median, over every timed batch of every round, of the anchor batch's
-seconds over that batch's collection seconds. A control row checks that design on
-itself every round: a second anchor loop in place of the training loop, with an update
-phase as long as the first row's between its batches; its paired ratios centre on 1
-when the design favours neither side.
+`train_online(callbacks=...)`) two anchor batches of as many frames run, and the `paired`
+column is the median, over every timed batch of every round, of the second one's seconds
+over that batch's collection seconds. The first anchor batch is not timed: it stands
+between the update phase and the timed one, so that the timed anchor batch follows a
+batch of env steps, as the training loop's collection does (it follows the timed anchor
+batch); an anchor batch timed right after an update phase runs about 7% slower. A
+control row checks that design on itself every round: a second anchor loop in place of
+the training loop, with an update phase as long as the first row's between its batches;
+its paired ratios centre on 1 when the design favours neither side.
 
     python benchmarks/online_throughput.py                     # ~5 minutes on 2 cores
     python benchmarks/online_throughput.py --rounds 5 --out benchmarks/results/online_throughput-DATE.txt
@@ -103,6 +106,7 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
     pairs = []
 
     def paired(trainer, epoch: int, metrics) -> None:
+        anchor.batch()  # untimed: the timed anchor batch follows a batch of steps, as the loop's collection does
         seconds = anchor.batch()
         if epoch > 1:  # the first batch warms the workers up
             pairs.append(seconds / metrics["time/collect_s"])
@@ -138,6 +142,7 @@ def control_pairs(config, source, batches: int, update_seconds: float) -> list[f
                 optimizer.zero_grad()
                 net(x).square().mean().backward()
                 optimizer.step()
+            anchor.batch()  # untimed, as in `training_loop`
             pairs.append(anchor.batch() / seconds)
     finally:
         ours.close()
