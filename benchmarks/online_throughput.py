@@ -21,18 +21,21 @@ Each round runs the anchor before and after every row (anchor, local, anchor,
 multiprocess, anchor, ...), and each ratio is the row's rate over the mean of the two
 anchor runs around it, so a drift of the machine's speed during the round reaches a row
 and its anchor alike; the table gives the medians over `--rounds` rounds, with the
-per-round collection ratios beside them. The machine's speed also moves within a row, by
+per-round collection ratios beside them (each anchor run steps a fresh, untrained network
+of its own, so these ratios also carry the difference in physics cost between its weights
+and the training policy's). The machine's speed also moves within a row, by
 more than the two loops differ on a shared machine, so each row is also paired batch by
 batch: after every batch of the training loop (its updates and logging done, through
-`train_online(callbacks=...)`) two anchor batches of as many frames run, and the `paired`
-column is the median, over every timed batch of every round, of the second one's seconds
-over that batch's collection seconds. The first anchor batch is not timed: it stands
-between the update phase and the timed one, so that the timed anchor batch follows a
-batch of env steps, as the training loop's collection does (it follows the timed anchor
-batch); an anchor batch timed right after an update phase runs about 7% slower. A
-control row checks that design on itself every round: a second anchor loop in place of
-the training loop, with an update phase as long as the first row's between its batches;
-its paired ratios centre on 1 when the design favours neither side.
+`train_online(callbacks=...)`) one anchor batch of as many frames runs, stepped by the
+training policy's weights of that moment (loaded into the anchor's copy of the network),
+and the `paired` column is the median, over every timed batch of every round, of the
+anchor batch's seconds over that batch's collection seconds. The weights matter: the
+physics costs more where the arm pushes against the table or the cube, and two
+untrained networks of different initial weights drive the arm differently. A control
+row checks that design on itself every round: a second anchor loop in place of the
+training loop, both with the same weights, and between its batches an update phase as
+long as the first row's; its paired ratios centre on 1 when the design favours neither
+side.
 
     python benchmarks/online_throughput.py                     # ~5 minutes on 2 cores
     python benchmarks/online_throughput.py --rounds 5 --out benchmarks/results/online_throughput-DATE.txt
@@ -106,7 +109,7 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
     pairs = []
 
     def paired(trainer, epoch: int, metrics) -> None:
-        anchor.batch()  # untimed: the timed anchor batch follows a batch of steps, as the loop's collection does
+        anchor.policy.load_state_dict(trainer.parts.policy.state_dict())  # the weights the next batch collects with
         seconds = anchor.batch()
         if epoch > 1:  # the first batch warms the workers up
             pairs.append(seconds / metrics["time/collect_s"])
@@ -124,11 +127,12 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
 
 def control_pairs(config, source, batches: int, update_seconds: float) -> list[float]:
     """The paired design checked on itself: a second `GymnasiumLoop` in place of the training loop,
-    and between its batches an update phase of `update_seconds` (Adam steps of a small MLP), as the
-    trainer's updates run between its batches; its ratios should centre on 1."""
+    with the same weights, and between its batches an update phase of `update_seconds` (Adam steps
+    of a small MLP), as the trainer's updates run between its batches; its ratios should centre on 1."""
     import torch
 
     ours, anchor = GymnasiumLoop(config, source), GymnasiumLoop(config, source)
+    anchor.policy.load_state_dict(ours.policy.state_dict())
     net = torch.nn.Sequential(torch.nn.Linear(64, 256), torch.nn.Tanh(), torch.nn.Linear(256, 1))
     optimizer, x = torch.optim.Adam(net.parameters()), torch.randn(config.algo.frames_per_batch, 64)
     pairs = []
@@ -142,7 +146,6 @@ def control_pairs(config, source, batches: int, update_seconds: float) -> list[f
                 optimizer.zero_grad()
                 net(x).square().mean().backward()
                 optimizer.step()
-            anchor.batch()  # untimed, as in `training_loop`
             pairs.append(anchor.batch() / seconds)
     finally:
         ours.close()
