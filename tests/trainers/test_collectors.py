@@ -13,6 +13,7 @@ import sys
 import pytest
 import torch
 from torch.nn.functional import softplus
+from torchrl.envs.llm.transforms.policy_version import PolicyVersion
 
 from manipagents.data import load_lerobot
 from manipagents.envs.collect import cached_demonstrations
@@ -22,6 +23,7 @@ from manipagents.trainers import ConfigError, apply_overrides, get_preset
 from manipagents.trainers.collectors import (
     POLICY_VERSION_KEY,
     CollectorWorkerError,
+    LocalCollector,
     collected_batches,
     make_collector,
     worker_layout,
@@ -127,6 +129,20 @@ def test_frames_carry_the_version_of_the_weights_the_learner_pushed(run):
     assert not torch.allclose(first_loc, torch.full_like(first_loc, first_loc.flatten()[0]))  # initial weights
     for i, batch in enumerate(batches[1:]):
         torch.testing.assert_close(batch["loc"], torch.full_like(batch["loc"], torch.tanh(torch.tensor(BIASES[i]))))
+
+
+def test_the_local_collector_tags_versions_without_a_per_step_transform(demos):
+    config = _config("local")
+    parts = _parts(config, demos)
+    collector = _collector(config, parts, None, batches=2)
+    try:
+        assert isinstance(collector, LocalCollector)
+        assert not any(isinstance(t, PolicyVersion) for t in collector.env.transform)  # no per-step version writes
+        batch = next(iter(collector))
+        assert batch[POLICY_VERSION_KEY].shape == batch.shape
+        assert batch[POLICY_VERSION_KEY].unique().tolist() == [collector.policy_version] == [1]
+    finally:
+        collector.shutdown()
 
 
 def test_every_episode_starts_from_a_stored_demonstration_state(run, demos):
