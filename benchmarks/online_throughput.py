@@ -121,7 +121,8 @@ def training_loop(config, source, backend: str, workers: int, envs_per_worker: i
     collect = sum(row["time/collect_s"] for row in history)
     update = sum(row["time/update_s"] for row in history)
     frames = len(history) * config.algo.frames_per_batch
-    return {"loop": frames / (collect + update), "collect": frames / collect, "pairs": pairs, "collect_share": collect / (collect + update), "update_share": update / (collect + update),
+    return {"loop": frames / (collect + update), "collect": frames / collect, "pairs": pairs,
+            "collect_share": collect / (collect + update), "update_share": update / (collect + update),
             "update_s": update / len(history)}
 
 

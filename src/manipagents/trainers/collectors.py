@@ -152,26 +152,26 @@ class LocalCollector(Collector):
     Each of its batches is collected with the weights pushed last, so every frame's
     `("next", "policy_version")` is the number of `update_policy_weights_()` calls so far,
     what `track_policy_version=True` writes. That option would write it at every env step
-    through a `PolicyVersion` transform, and so step the env inside a `TransformedEnv`,
-    whose TensorDict clone and transform calls at every step cost more than the tag.
-    Build it with `LOCAL_COLLECTOR_OPTIONS` (no `track_policy_version`).
+    through a `PolicyVersion` transform appended to the env, a transform call per step (and
+    a `TransformedEnv` with its per-step TensorDict clone, for an env that has no transform
+    of its own). Build it with `LOCAL_COLLECTOR_OPTIONS` (no `track_policy_version`).
     """
 
     def __init__(self, *args: Any, **kwargs: Any) -> None:
-        self.pushes = 0
+        self._pushes = 0
         super().__init__(*args, post_collect_hook=self._tag_version, **kwargs)
 
     def update_policy_weights_(self, *args: Any, **kwargs: Any) -> None:
         super().update_policy_weights_(*args, **kwargs)
-        self.pushes += 1
+        self._pushes += 1
 
     @property
     def policy_version(self) -> int:
         """Weight pushes so far: the version of the policy the next batch is collected with."""
-        return self.pushes
+        return self._pushes
 
     def _tag_version(self, batch: TensorDictBase) -> None:
-        batch.set(POLICY_VERSION_KEY, torch.full(batch.shape, self.pushes, dtype=torch.int64, device=batch.device))
+        batch.set(POLICY_VERSION_KEY, torch.full(batch.shape, self._pushes, dtype=torch.int64, device=batch.device))
 
 
 class RayCollectorWorker(Collector):
