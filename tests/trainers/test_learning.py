@@ -292,10 +292,14 @@ def gail_ppo_run(dataset: Path, out: Path, seed: int, lam: float, *overrides: st
     return gripper_to_cube(train_online(config).run_dir)
 
 
+#: the compared variants and their weight `lam` of the GAIL reward: the full model (hybrid reward) and RL only
+GAIL_PPO_VARIANTS = {"full": 0.5, "rl_only": 0.0}
+
+
 def gail_ppo_scores(dataset: Path, out: Path, seed: int = 0, *overrides: str) -> dict[str, dict[str, float]]:
-    """The full model (hybrid reward, lam 0.5) and RL only (lam 0) on Lift from 30 demonstrations
-    (with `overrides` on top of the test's budget): each one's final weights' scores."""
-    return {name: gail_ppo_run(dataset, out / name, seed, lam, *overrides) for name, lam in (("full", 0.5), ("rl_only", 0.0))}
+    """Every one of `GAIL_PPO_VARIANTS` on Lift from 30 demonstrations (with `overrides` on top of
+    the test's budget): each one's final weights' scores."""
+    return {name: gail_ppo_run(dataset, out / name, seed, lam, *overrides) for name, lam in GAIL_PPO_VARIANTS.items()}
 
 
 #: the test's seeds: it compares the two variants' mean over both runs, as the BCQ test does
@@ -318,8 +322,8 @@ def shared_run(tmp_path_factory, name: str, compute: Callable[[], dict[str, floa
 
 
 def gail_ppo_variant(tmp_path_factory, dataset: Path, variant: str, seed: int) -> dict[str, float]:
-    """One seed's run of `variant` (`"full"`, lam 0.5; `"rl_only"`, lam 0), trained once per session."""
-    lam = {"full": 0.5, "rl_only": 0.0}[variant]
+    """One seed's run of `variant` (a key of `GAIL_PPO_VARIANTS`), trained once per session."""
+    lam = GAIL_PPO_VARIANTS[variant]
     name = f"gail_ppo_{variant}_s{seed}"
     return shared_run(tmp_path_factory, name, lambda: gail_ppo_run(dataset, tmp_path_factory.mktemp(name), seed, lam))
 
